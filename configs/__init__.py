@@ -1,0 +1,1 @@
+"""lfplatform's Hydra configs, shipped inside the package (see setup.py)."""

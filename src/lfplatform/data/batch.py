@@ -1,0 +1,66 @@
+"""The batch the network consumes: multi-sweep range images plus per-pixel and per-object targets."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+
+import torch
+
+
+@dataclass
+class Batch:
+    """A collated batch of B samples with S+1 sweeps each (sweep 0 is the current one, sweep s the one
+    s revolutions earlier), range images of H x W pixels, K objects (padded) and T+1 time steps.
+
+    Attributes:
+        images: (B, S+1, C, H, W) float32 input channels of each sweep in its own image frame; channel
+            order range, intensity, valid [, height above ground, on-road] (``channel_names``).
+        xyz: (B, S+1, H, W, 3) float32 point of each pixel in its own sweep's sensor frame (0 if empty).
+        valid: (B, S+1, H, W) bool pixel holds a point.
+        sweep_to_current: (B, S+1, 4, 4) float32 the paper's P_0 P_s^-1 (sweep s frame -> current frame).
+        cls: (B, H, W) int64 global class id of each current-sweep pixel (0 background or empty).
+        obj_index: (B, H, W) int64 index of the pixel's object along K, -1 for none.
+        boxes: (B, K, T+1, 5) float32 object boxes x, y, l, w, yaw at t = 0..T in the current frame.
+        box_valid: (B, K, T+1) bool the object exists (is labelled) at step t.
+        box_class: (B, K) int64 global class id, 0 for padding.
+        frame_id: B strings naming scene and sweep.
+        channel_names: names of the C input channels.
+    """
+
+    images: torch.Tensor
+    xyz: torch.Tensor
+    valid: torch.Tensor
+    sweep_to_current: torch.Tensor
+    cls: torch.Tensor
+    obj_index: torch.Tensor
+    boxes: torch.Tensor
+    box_valid: torch.Tensor
+    box_class: torch.Tensor
+    frame_id: list[str] = field(default_factory=list)
+    channel_names: tuple[str, ...] = ("range", "intensity", "valid")
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def num_sweeps(self) -> int:
+        return int(self.images.shape[1])
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> "Batch":
+        moved = {
+            f.name: getattr(self, f.name).to(device, non_blocking=non_blocking)
+            if isinstance(getattr(self, f.name), torch.Tensor)
+            else getattr(self, f.name)
+            for f in fields(self)
+        }
+        return Batch(**moved)
+
+    def pin_memory(self) -> "Batch":
+        pinned = {
+            f.name: getattr(self, f.name).pin_memory()
+            if isinstance(getattr(self, f.name), torch.Tensor)
+            else getattr(self, f.name)
+            for f in fields(self)
+        }
+        return Batch(**pinned)

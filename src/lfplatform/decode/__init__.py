@@ -1,0 +1,1 @@
+"""From per-pixel network outputs to objects: trajectory decoding, clustering, NMS."""

@@ -1,0 +1,1 @@
+"""The LaserFlow network: multi-sweep fusion, range-view backbone and prediction heads."""
