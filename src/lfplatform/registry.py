@@ -7,6 +7,7 @@ Entry points are loaded lazily: only when a registry is first asked for a name i
 
 from __future__ import annotations
 
+import warnings
 from importlib import import_module
 from importlib.metadata import entry_points
 from typing import Any, Callable, Iterator
@@ -56,7 +57,12 @@ class Registry:
             if ep.name in self._objects:
                 continue
             origin = ep.dist.name if ep.dist is not None else ep.value
-            self.add(ep.name, ep.load(), origin)
+            try:
+                obj = ep.load()
+            except Exception as err:  # a broken third-party plugin must not take the platform down
+                warnings.warn(f"lfplatform: skipping {self.kind} plugin '{ep.name}' from {origin}: {err}")
+                continue
+            self.add(ep.name, obj, origin)
 
     def get(self, name: str) -> Any:
         if name not in self._objects:

@@ -1,0 +1,61 @@
+# Primary config of the `lfplatform` command.
+# fusion, curriculum and head are deliberately NOT in this defaults list, so that `+fusion=proposed` works as
+# typed; the CLI fills in +fusion=proposed +curriculum=uncertainty +head=vehicle when they are not given.
+defaults:
+  - data: sim_small
+  - model: small
+  - trainer: cpu
+  - logger: wandb
+  - _self_
+  - experiment: null
+
+seed: 42
+# Checkpoint to start from: a path, or `last` for the newest last.ckpt under output_root (resume).
+ckpt_path: null
+# Where runs go: every run gets its own directory <output_root>/<run_name>.
+output_root: outputs
+run_name: ${now:%Y-%m-%d_%H-%M-%S}
+# `lfplatform data generate`: output folder. `lfplatform predict`: input (split name `val`/`test`, a data
+# preset's split, or an MCAP file) and output file.
+out: null
+input: test
+output: null
+
+evaluation:
+  # Region of interest: atg4d (144 x 80 m), nuscenes (100 x 100 m) or full (240 m circle).
+  roi: full
+  # AP IoU thresholds and forecast recall points per class (the paper's Section IV protocol).
+  ap_iou: {vehicle: 0.7, pedestrian: 0.5, bicycle: 0.5}
+  forecast_recall: {vehicle: 0.8, pedestrian: 0.8, bicycle: 0.6}
+  forecast_iou: 0.5
+  forecast_times: [0.0, 1.0, 3.0]
+  # Validation batches whose images and BEV plots go to the dashboard each validation epoch.
+  log_images: 1
+
+hydra:
+  run:
+    dir: ${output_root}/${run_name}
+  sweep:
+    dir: ${output_root}/multirun/${run_name}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false
+  help:
+    app_name: lfplatform
+    header: |
+      lfplatform: range-view LiDAR detection and motion forecasting (LaserFlow).
+      Usage: lfplatform fit|validate|test|predict [overrides]   (see `lfplatform --help` for all commands)
+    footer: |
+      Groups appended with +: fusion (+fusion=proposed|late|early|<plugin>), curriculum
+      (+curriculum=uncertainty|none|weight), head (+head=vehicle|multiclass); defaults filled in when omitted.
+      Powered by Hydra (https://hydra.cc). Use --hydra-help to view Hydra specific help.
+    template: |
+      ${hydra.help.header}
+      == Config groups ==
+      $APP_CONFIG_GROUPS
+      == Config ==
+      Override anything in the config (foo.bar=value)
+
+      $CONFIG
+
+      ${hydra.help.footer}

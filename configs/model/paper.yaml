@@ -1,0 +1,17 @@
+# Paper-size network (Fig. 3: 64 kernels in the backbone) and LaserNet's optimiser set-up.
+defaults:
+  - small
+  - _self_
+backbone:
+  channels: 64
+  num_stages: 4
+  blocks_per_stage: 2
+optimizer:
+  name: adam
+  lr: 2.0e-3
+  weight_decay: 0.0
+scheduler:
+  warmup_steps: 1000
+  decay: exponential
+  gamma: 0.99
+  decay_every: 1500

@@ -1,0 +1,24 @@
+# CPU-sized network: trains on the simulated `small` sensor within minutes on 2 cores.
+backbone:
+  channels: 32
+  num_stages: 3
+  blocks_per_stage: 1
+optimizer:
+  name: adamw          # adamw | adam (LaserNet's set-up: Adam with warm-up and exponential decay)
+  lr: 2.0e-3
+  weight_decay: 1.0e-4
+scheduler:
+  warmup_steps: 30
+  decay: cosine        # cosine | exponential | constant
+  min_lr_ratio: 0.05   # cosine: final lr / lr
+  gamma: 0.99          # exponential: lr factor per decay_every steps
+  decay_every: 100
+loss:
+  lambda_reg: 4.0
+  gamma: 2.0
+  uncertainty: true    # false: the paper's "No Uncertainty" row (mean only, L1 on the corners)
+postprocess:
+  score_threshold: 0.3
+  bandwidth: 1.0
+  nms_iou: 0.3
+  max_objects: 200

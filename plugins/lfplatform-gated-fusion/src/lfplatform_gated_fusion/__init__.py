@@ -1,0 +1,1 @@
+"""Example lfplatform plugin: a fusion module registered through entry points."""

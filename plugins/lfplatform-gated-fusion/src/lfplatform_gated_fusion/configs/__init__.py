@@ -1,0 +1,1 @@
+"""Hydra config groups contributed by this plugin (found through the ``lfplatform.configs`` entry point)."""

@@ -1,0 +1,3 @@
+# lfplatform fit +fusion=gated
+name: gated
+channels: 16

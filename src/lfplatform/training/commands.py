@@ -1,0 +1,259 @@
+"""What each CLI command does with a composed config: build data, model and trainer, then run."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+log = logging.getLogger("lfplatform")
+
+
+class ConfigValueError(ValueError):
+    """An invalid value in the composed config; printed as one line by the CLI."""
+
+
+def _container(node: Any) -> Any:
+    return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
+
+
+def run_directory() -> Path:
+    from hydra.core.hydra_config import HydraConfig
+
+    return Path(HydraConfig.get().runtime.output_dir)
+
+
+def find_last_checkpoint(output_root: Path) -> Path:
+    """The newest ``checkpoints/last.ckpt`` of any run below ``output_root`` (``ckpt_path=last``)."""
+    candidates = sorted(output_root.glob("**/checkpoints/last.ckpt"), key=lambda p: p.stat().st_mtime)
+    if not candidates:
+        raise ConfigValueError(f"ckpt_path=last: no run with checkpoints/last.ckpt under {output_root}; train first")
+    return candidates[-1]
+
+
+def resolve_checkpoint(cfg: DictConfig) -> Path | None:
+    if cfg.ckpt_path in (None, ""):
+        return None
+    if cfg.ckpt_path == "last":
+        return find_last_checkpoint(Path(cfg.output_root))
+    path = Path(cfg.ckpt_path)
+    if not path.is_file():
+        raise ConfigValueError(f"ckpt_path={cfg.ckpt_path}: no such checkpoint file")
+    return path
+
+
+def _checkpoint_config(path: Path) -> dict[str, Any]:
+    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+    return checkpoint.get("hyper_parameters", {}).get("config", {})
+
+
+def model_config_for(cfg: DictConfig, checkpoint: Path | None, command: str) -> DictConfig:
+    """For evaluation commands the architecture comes from the checkpoint: the network groups the user did
+    not choose explicitly (fusion, curriculum, head: filled-in defaults) and the model, and the sensor and
+    sweep layout of the data it was trained on."""
+    if checkpoint is None or command == "fit":
+        return cfg
+    stored = _checkpoint_config(checkpoint)
+    if not stored:
+        return cfg
+    merged = OmegaConf.to_container(cfg, resolve=True)
+    filled = os.environ.get("LFPLATFORM_FILLED_DEFAULTS", "").split()
+    for group in ("fusion", "curriculum", "head"):
+        if f"+{group}={cfg[group].get('name', '')}" in filled or group not in merged:
+            merged[group] = stored.get(group, merged.get(group))
+    merged["model"] = stored.get("model", merged["model"])
+    for key in ("sensor", "num_sweeps", "future_steps", "future_interval", "map_channels"):
+        if key in stored.get("data", {}):
+            merged["data"][key] = stored["data"][key]
+    return OmegaConf.create(merged)
+
+
+def build_datamodule(cfg: DictConfig):
+    from lfplatform.data.datamodule import LaserFlowDataModule
+
+    return LaserFlowDataModule.from_config(_container(cfg.data))
+
+
+def build_module(cfg: DictConfig, datamodule) -> "LaserFlowModule":
+    from lfplatform.losses import LaserFlowLoss
+    from lfplatform.model.network import build_network
+    from lfplatform.registry import CURRICULUM
+    from lfplatform.training.module import LaserFlowModule
+
+    fusion_cfg, head_cfg = _container(cfg.fusion), _container(cfg.head)
+    curriculum_cfg = dict(_container(cfg.curriculum))
+    model_cfg = _container(cfg.model)
+    network = build_network(
+        fusion_cfg,
+        model_cfg["backbone"],
+        head_cfg,
+        in_channels=datamodule.in_channels,
+        num_sweeps=datamodule.num_sweeps,
+        num_time_steps=datamodule.time_steps,
+        sensor=datamodule.sensor,
+    )
+    curriculum = CURRICULUM.get(curriculum_cfg.pop("name"))(num_time_steps=datamodule.time_steps, **curriculum_cfg)
+    loss = LaserFlowLoss(**model_cfg["loss"])
+    return LaserFlowModule(
+        network,
+        curriculum,
+        loss,
+        network.head.classes,
+        future_interval=datamodule.future_interval,
+        optimizer=model_cfg["optimizer"],
+        scheduler=model_cfg["scheduler"],
+        postprocess=model_cfg["postprocess"],
+        evaluation=_container(cfg.evaluation),
+        config=OmegaConf.to_container(cfg, resolve=True),
+    )
+
+
+def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
+    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger, WandbLogger
+
+    loggers: list = [CSVLogger(save_dir=str(run_dir), name="csv", version="")]
+    kind = cfg.logger.name
+    if kind == "wandb":
+        mode = cfg.logger.get("mode", "auto")
+        if mode == "auto":
+            mode = os.environ.get("WANDB_MODE") or ("online" if _wandb_account_configured() else "offline")
+        if mode != "disabled":
+            loggers.append(
+                WandbLogger(project=cfg.logger.project, save_dir=str(run_dir), name=run_dir.name, mode=mode)
+            )
+    elif kind == "tensorboard":
+        loggers.append(TensorBoardLogger(save_dir=str(run_dir), name="tensorboard", version=""))
+    elif kind != "csv":
+        raise ConfigValueError(f"unknown logger '{kind}'; use logger=wandb, tensorboard or csv")
+    return loggers
+
+
+def _wandb_account_configured() -> bool:
+    if os.environ.get("WANDB_API_KEY"):
+        return True
+    netrc = Path(os.environ.get("NETRC", Path.home() / ".netrc"))
+    return netrc.is_file() and "api.wandb.ai" in netrc.read_text(errors="ignore")
+
+
+def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichModelSummary, RichProgressBar
+
+    from lfplatform.curriculum.callback import AlphaAnnealing
+
+    callbacks: list = [RichProgressBar(leave=True)]
+    if command == "fit":
+        callbacks += [
+            ModelCheckpoint(
+                dirpath=str(run_dir / "checkpoints"),
+                filename="best-{step}",
+                monitor="val/loss",
+                mode="min",
+                save_top_k=1,
+                save_last=True,
+            ),
+            AlphaAnnealing(),
+            LearningRateMonitor(logging_interval="step"),
+            RichModelSummary(max_depth=2),
+        ]
+    trainer_kwargs = dict(_container(cfg.trainer))
+    try:
+        return L.Trainer(
+            default_root_dir=str(run_dir),
+            logger=build_loggers(cfg, run_dir),
+            callbacks=callbacks,
+            enable_model_summary=False,
+            **trainer_kwargs,
+        )
+    except (TypeError, ValueError) as err:
+        raise ConfigValueError(f"invalid trainer config: {err}") from err
+
+
+def _print_results(title: str, metrics: dict[str, float], run_dir: Path) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for name, value in sorted(metrics.items()):
+        table.add_row(name, f"{value:.4f}")
+    console = Console()
+    console.print(table)
+    console.print(f"run directory: {run_dir.resolve()}")
+
+
+def _save_metrics(run_dir: Path, stage: str, metrics: dict[str, float]) -> None:
+    path = run_dir / f"metrics_{stage}.json"
+    path.write_text(json.dumps(metrics, indent=2, sort_keys=True, allow_nan=True))
+
+
+def run(command: str, cfg: DictConfig) -> None:
+    if command == "data generate":
+        return generate_data(cfg)
+    if "fusion" not in cfg or "curriculum" not in cfg or "head" not in cfg:
+        raise ConfigValueError("fusion, curriculum and head must be chosen: add +fusion=... +curriculum=... +head=...")
+    filled = os.environ.get("LFPLATFORM_FILLED_DEFAULTS")
+    if filled:
+        log.info("filled in defaults: %s", filled)
+    run_dir = run_directory()
+    L.seed_everything(int(cfg.seed), workers=True)
+    checkpoint = resolve_checkpoint(cfg)
+    cfg = model_config_for(cfg, checkpoint, command)
+    datamodule = build_datamodule(cfg)
+    module = build_module(cfg, datamodule)
+    trainer = build_trainer(cfg, run_dir, command)
+
+    if command == "fit":
+        if checkpoint is not None:
+            log.info("resuming from %s", checkpoint)
+        trainer.fit(module, datamodule=datamodule, ckpt_path=str(checkpoint) if checkpoint else None)
+        trainer.validate(module, datamodule=datamodule, verbose=False)
+        stage = "val"
+    elif command in ("validate", "test"):
+        if checkpoint is None:
+            raise ConfigValueError(f"{command} needs a checkpoint: ckpt_path=PATH or ckpt_path=last")
+        run = trainer.validate if command == "validate" else trainer.test
+        run(module, datamodule=datamodule, ckpt_path=str(checkpoint), verbose=False)
+        stage = "val" if command == "validate" else "test"
+    elif command == "predict":
+        return predict(cfg, trainer, module, datamodule, checkpoint, run_dir)
+    else:
+        raise ConfigValueError(f"unknown command '{command}'")
+    if trainer.is_global_zero:
+        _save_metrics(run_dir, stage, module.last_metrics)
+        _print_results(f"{command}: {stage} metrics", module.last_metrics, run_dir)
+
+
+def predict(cfg, trainer, module, datamodule, checkpoint, run_dir: Path) -> None:
+    from lfplatform.training.predictions import write_predictions
+
+    if checkpoint is None:
+        raise ConfigValueError("predict needs a checkpoint: ckpt_path=PATH or ckpt_path=last")
+    datamodule.predict_split = str(cfg.input)
+    frames = trainer.predict(module, datamodule=datamodule, ckpt_path=str(checkpoint))
+    output = Path(cfg.output) if cfg.output else run_dir / "predictions.jsonl"
+    if trainer.is_global_zero:
+        count = write_predictions([f for batch in frames for f in batch], output)
+        print(f"wrote {count} frames of predictions to {output.resolve()}")
+
+
+def generate_data(cfg: DictConfig) -> None:
+    from lfplatform.sources.simulator import generate_dataset
+    from lfplatform.data.datamodule import resolve_sensor
+
+    if not cfg.out:
+        raise ConfigValueError("data generate needs an output folder: out=DIR")
+    data_cfg = _container(cfg.data)
+    if data_cfg["source"]["name"] != "simulator":
+        raise ConfigValueError(
+            f"data generate writes simulated datasets; data={data_cfg['source']['name']} is not simulated"
+        )
+    options = {k: v for k, v in data_cfg["source"].items() if k != "name"}
+    path = generate_dataset(options, resolve_sensor(data_cfg["sensor"]), Path(cfg.out))
+    print(f"dataset written to {Path(path).resolve()}")

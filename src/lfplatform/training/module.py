@@ -1,0 +1,200 @@
+"""The LaserFlow LightningModule: the paper's Figure 3 end to end, trained with Section III-C's objective.
+
+    sweeps --fusion--> per-sweep features -> transformer -> warp --backbone--> features --head--> HeadOutput
+    HeadOutput --loss (focal + lambda * Laplace KL, curriculum b~_t)--> training signal
+    HeadOutput --decode + cluster + NMS--> objects --metrics--> AP, L2 at a fixed recall, calibration
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Callable
+
+import lightning as L
+import torch
+
+from lfplatform.data.batch import Batch
+from lfplatform.data.structures import CLASS_NAMES
+from lfplatform.decode.postprocess import detect_objects
+from lfplatform.losses import LaserFlowLoss
+from lfplatform.metrics import BEVAveragePrecision, ForecastL2AtRecall, RegionOfInterest, TrajectoryCalibration
+from lfplatform.model.network import LaserFlowNet
+from lfplatform.training.optim import build_optimizer, lr_factor
+
+log = logging.getLogger(__name__)
+
+# Hooks through which dashboards receive figures during validation: called as hook(module, batch, head_output,
+# detections, targets) on the first `evaluation.log_images` validation batches of each epoch.
+ValidationFigureHook = Callable[["LaserFlowModule", Batch, Any, list[dict], list[dict]], None]
+
+
+class LaserFlowModule(L.LightningModule):
+    """Composes the registry-selected network parts, the loss and the curriculum.
+
+    Args:
+        network: fusion -> backbone -> head.
+        curriculum: supplies the ground-truth scales b~_t and per-step weights; its alpha is set by the
+            AlphaAnnealing callback.
+        loss: focal + lambda * trajectory loss.
+        classes: the head's classes, background first.
+        future_interval: seconds between forecast steps.
+        optimizer, scheduler, postprocess, evaluation: config dicts (see configs/model and configs/lfplatform.yaml).
+        config: the resolved run config, stored in checkpoints so `validate`/`test`/`predict` rebuild the model.
+    """
+
+    def __init__(
+        self,
+        network: LaserFlowNet,
+        curriculum: Any,
+        loss: LaserFlowLoss,
+        classes: tuple[str, ...],
+        *,
+        future_interval: float,
+        optimizer: dict[str, Any],
+        scheduler: dict[str, Any],
+        postprocess: dict[str, Any],
+        evaluation: dict[str, Any],
+        config: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters({"config": config or {}})
+        self.network = network
+        self.curriculum = curriculum
+        self.loss = loss
+        self.classes = tuple(classes)
+        self.optimizer_cfg, self.scheduler_cfg = dict(optimizer), dict(scheduler)
+        self.postprocess_cfg, self.evaluation_cfg = dict(postprocess), dict(evaluation)
+        self.future_interval = float(future_interval)
+        lookup = [self.classes.index(name) if name in self.classes else 0 for name in CLASS_NAMES]
+        self.register_buffer("class_lookup", torch.tensor(lookup, dtype=torch.long), persistent=False)
+        self.skipped_steps = 0
+        self.figure_hooks: list[ValidationFigureHook] = []
+        self.last_metrics: dict[str, float] = {}
+        self._build_metrics()
+
+    # ------------------------------------------------------------------ metrics
+    def _build_metrics(self) -> None:
+        names = self.classes[1:]
+        ev = self.evaluation_cfg
+        roi = RegionOfInterest.from_config(ev.get("roi", "full"))
+        ap_iou = {n: float(ev.get("ap_iou", {}).get(n, 0.5)) for n in names}
+        recall = {n: float(ev.get("forecast_recall", {}).get(n, 0.8)) for n in names}
+        self.ap_metric = BEVAveragePrecision(iou_threshold=ap_iou, classes=names, roi=roi)
+        self.forecast_metric = ForecastL2AtRecall(
+            recall=recall,
+            iou_threshold=float(ev.get("forecast_iou", 0.5)),
+            times=tuple(float(t) for t in ev.get("forecast_times", (0.0, 1.0, 3.0))),
+            time_step=self.future_interval,
+            classes=names,
+            roi=roi,
+        )
+        self.calibration_metric = TrajectoryCalibration(
+            time_steps=self.network.head.num_time_steps, iou_threshold=float(ev.get("forecast_iou", 0.5)), classes=names
+        )
+
+    def frame_targets(self, batch: Batch) -> list[dict[str, torch.Tensor]]:
+        """Ground truth per frame in head class indices: boxes (M, 5) at t=0, labels (M,), trajectory
+        (M, T+1, 2), valid (M, T+1), yaw (M, T+1)."""
+        labels = self.class_lookup[batch.box_class]
+        keep = (labels > 0) & batch.box_valid[..., 0]
+        return [
+            {
+                "boxes": batch.boxes[b, keep[b], 0],
+                "labels": labels[b, keep[b]],
+                "trajectory": batch.boxes[b, keep[b], :, :2],
+                "yaw": batch.boxes[b, keep[b], :, 4],
+                "valid": batch.box_valid[b, keep[b]],
+                "frame_id": batch.frame_id[b] if batch.frame_id else str(b),
+            }
+            for b in range(batch.batch_size)
+        ]
+
+    # ------------------------------------------------------------------ steps
+    def forward(self, batch: Batch):
+        return self.network(batch)
+
+    def _losses(self, batch: Batch) -> tuple[Any, dict[str, torch.Tensor]]:
+        out = self.network(batch)
+        return out, self.loss(out, batch, self.class_lookup[batch.cls], self.curriculum)
+
+    def _log_losses(self, stage: str, losses: dict[str, torch.Tensor], batch_size: int) -> None:
+        on_step = stage == "train"
+        kwargs = {"batch_size": batch_size, "on_step": on_step, "on_epoch": not on_step, "sync_dist": not on_step}
+        self.log(f"{stage}/loss", losses["total"], prog_bar=True, **kwargs)
+        self.log(f"{stage}/loss_cls", losses["cls"], **kwargs)
+        self.log(f"{stage}/loss_reg", losses["reg"], **kwargs)
+        for t, value in enumerate(losses["reg_t"]):
+            self.log(f"{stage}/loss_reg_t{t}", value, **kwargs)
+
+    def training_step(self, batch: Batch, batch_idx: int):
+        _, losses = self._losses(batch)
+        total = losses["total"]
+        nonfinite = (~torch.isfinite(total.detach())).float()
+        if self.trainer.world_size > 1:  # every rank must skip together or DDP's all-reduce hangs
+            nonfinite = self.trainer.strategy.reduce(nonfinite, reduce_op="max")
+        if nonfinite.item() > 0:
+            self.skipped_steps += 1
+            log.warning("non-finite loss at step %d: step skipped (%d so far)", self.global_step, self.skipped_steps)
+            self.log("train/skipped_nonfinite_steps", float(self.skipped_steps), on_step=True)
+            return None
+        self._log_losses("train", losses, batch.batch_size)
+        return total
+
+    def validation_step(self, batch: Batch, batch_idx: int) -> None:
+        self._evaluate_batch("val", batch, batch_idx)
+
+    def test_step(self, batch: Batch, batch_idx: int) -> None:
+        self._evaluate_batch("test", batch, batch_idx)
+
+    def _evaluate_batch(self, stage: str, batch: Batch, batch_idx: int) -> None:
+        out, losses = self._losses(batch)
+        self._log_losses(stage, losses, batch.batch_size)
+        detections = self.detect(out, batch)
+        targets = self.frame_targets(batch)
+        self.ap_metric.update(detections, targets)
+        self.forecast_metric.update(detections, targets)
+        self.calibration_metric.update(detections, targets)
+        if batch_idx < int(self.evaluation_cfg.get("log_images", 0)):
+            for hook in self.figure_hooks:
+                hook(self, batch, out, detections, targets)
+
+    def detect(self, out, batch: Batch) -> list[dict[str, torch.Tensor]]:
+        """Objects per frame (see lfplatform.decode.postprocess.detect_objects), with frame ids."""
+        detections = detect_objects(out, batch.xyz[:, 0], batch.valid[:, 0], **self.postprocess_cfg)
+        for b, frame in enumerate(detections):
+            frame["frame_id"] = batch.frame_id[b] if batch.frame_id else str(b)
+        return detections
+
+    def predict_step(self, batch: Batch, batch_idx: int) -> list[dict[str, torch.Tensor]]:
+        return self.detect(self.network(batch), batch)
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_metrics("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_metrics("test")
+
+    def _log_metrics(self, stage: str) -> None:
+        results: dict[str, float] = {}
+        for name, value in self.ap_metric.compute().items():
+            results[f"AP/{name}"] = float(value)
+        for name, value in self.forecast_metric.compute().items():
+            results[name] = float(value)
+        calibration = self.calibration_metric.compute()
+        results["calibration/miscalibration"] = float(calibration["miscalibration"])
+        self.last_calibration = {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in calibration.items()}
+        for metric in (self.ap_metric, self.forecast_metric, self.calibration_metric):
+            metric.reset()
+        self.last_metrics = results
+        finite = {f"{stage}/{k}": v for k, v in results.items() if v == v}  # NaN: class absent from this split
+        if finite:
+            self.log_dict(finite, sync_dist=False)
+
+    # ------------------------------------------------------------------ optimisation
+    def configure_optimizers(self):
+        optimizer = build_optimizer(self.parameters(), self.optimizer_cfg)
+        total = int(self.trainer.estimated_stepping_batches) if self.trainer is not None else 1
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda step: lr_factor(step, total, self.scheduler_cfg)
+        )
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

@@ -1,0 +1,55 @@
+"""Shared test fixtures. Every test runs with W&B disabled and its own dataset cache."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+LFPLATFORM = str(Path(sys.executable).with_name("lfplatform"))
+
+# Overrides that make a CLI run take seconds: a tiny simulated dataset and model, few steps.
+TINY_RUN = [
+    "data.source.num_scenes.train=2",
+    "data.source.num_scenes.val=1",
+    "data.source.num_scenes.test=1",
+    "data.source.sim.num_sweeps=14",
+    "data.source.workers=1",
+    "data.batch_size=2",
+    "data.num_workers=0",
+    "model.backbone.channels=8",
+    "model.backbone.num_stages=2",
+    "trainer.max_steps=4",
+    "trainer.val_check_interval=4",
+    "trainer.limit_val_batches=2",
+    "trainer.log_every_n_steps=1",
+    "logger=csv",
+]
+
+
+@pytest.fixture(autouse=True)
+def _wandb_disabled(monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "disabled")
+    monkeypatch.delenv("LFPLATFORM_COMMAND", raising=False)
+    monkeypatch.delenv("LFPLATFORM_FILLED_DEFAULTS", raising=False)
+
+
+@pytest.fixture(scope="session")
+def dataset_cache(tmp_path_factory) -> Path:
+    """One simulated-data cache for the whole session, so CLI tests generate each tiny dataset once."""
+    return tmp_path_factory.mktemp("lfplatform-cache")
+
+
+def run_cli(args: list[str], cwd: Path, cache: Path, timeout: float = 600, env: dict | None = None):
+    """Run the installed `lfplatform` command in a subprocess; returns the CompletedProcess."""
+    full_env = {**os.environ, "WANDB_MODE": "disabled", "LFPLATFORM_CACHE": str(cache), **(env or {})}
+    full_env.pop("LFPLATFORM_COMMAND", None)
+    full_env.pop("LFPLATFORM_FILLED_DEFAULTS", None)
+    return subprocess.run(
+        [LFPLATFORM, *args], cwd=cwd, env=full_env, capture_output=True, text=True, timeout=timeout
+    )
