@@ -1,1 +1,32 @@
-"""metrics"""
+"""Evaluation metrics of the paper's Section IV as torchmetrics Metrics that are exact under DDP.
+
+- :class:`BEVAveragePrecision`: rotated-BEV AP per class.
+- :class:`ForecastL2AtRecall`: centre L2 error at fixed detection recall.
+- :class:`TrajectoryCalibration`: along/cross-track calibration of the predicted Laplace distributions.
+- :class:`RegionOfInterest`: evaluation regions (ATG4D 144 x 80 m, nuScenes 100 x 100 m, full 240 m circle).
+- :func:`paper_table`, :func:`results_to_json`: reporting.
+"""
+
+from lfplatform.metrics.ap import BEVAveragePrecision, average_precision
+from lfplatform.metrics.calibration import TrajectoryCalibration, laplace_cdf
+from lfplatform.metrics.forecast import DEFAULT_RECALLS, ForecastL2AtRecall, l2_at_recall
+from lfplatform.metrics.matching import DEFAULT_IOU_THRESHOLDS, MetricInputError, greedy_match
+from lfplatform.metrics.report import paper_table, results_to_json
+from lfplatform.metrics.roi import RegionOfInterest, RegionOfInterestError
+
+__all__ = [
+    "BEVAveragePrecision",
+    "DEFAULT_IOU_THRESHOLDS",
+    "DEFAULT_RECALLS",
+    "ForecastL2AtRecall",
+    "MetricInputError",
+    "RegionOfInterest",
+    "RegionOfInterestError",
+    "TrajectoryCalibration",
+    "average_precision",
+    "greedy_match",
+    "l2_at_recall",
+    "laplace_cdf",
+    "paper_table",
+    "results_to_json",
+]

@@ -144,6 +144,8 @@ def _wandb_account_configured() -> bool:
 def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichModelSummary, RichProgressBar
 
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+
     from lfplatform.curriculum.callback import AlphaAnnealing
 
     callbacks: list = [RichProgressBar(leave=True)]
@@ -170,8 +172,8 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
             enable_model_summary=False,
             **trainer_kwargs,
         )
-    except (TypeError, ValueError) as err:
-        raise ConfigValueError(f"invalid trainer config: {err}") from err
+    except (TypeError, ValueError, MisconfigurationException) as err:
+        raise ConfigValueError(f"invalid trainer config: {err}".replace("\n", " ")) from err
 
 
 def _print_results(title: str, metrics: dict[str, float], run_dir: Path) -> None:
@@ -214,6 +216,7 @@ def run(command: str, cfg: DictConfig) -> None:
             log.info("resuming from %s", checkpoint)
         trainer.fit(module, datamodule=datamodule, ckpt_path=str(checkpoint) if checkpoint else None)
         trainer.validate(module, datamodule=datamodule, verbose=False)
+        print(f"rank {trainer.global_rank}: training finished at global step {trainer.global_step}", flush=True)
         stage = "val"
     elif command in ("validate", "test"):
         if checkpoint is None:

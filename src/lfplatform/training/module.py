@@ -104,7 +104,7 @@ class LaserFlowModule(L.LightningModule):
                 "trajectory": batch.boxes[b, keep[b], :, :2],
                 "yaw": batch.boxes[b, keep[b], :, 4],
                 "valid": batch.box_valid[b, keep[b]],
-                "frame_id": batch.frame_id[b] if batch.frame_id else str(b),
+                "frame_id": batch.frame_id[b] if batch.frame_id else None,
             }
             for b in range(batch.batch_size)
         ]
@@ -162,7 +162,7 @@ class LaserFlowModule(L.LightningModule):
         """Objects per frame (see lfplatform.decode.postprocess.detect_objects), with frame ids."""
         detections = detect_objects(out, batch.xyz[:, 0], batch.valid[:, 0], **self.postprocess_cfg)
         for b, frame in enumerate(detections):
-            frame["frame_id"] = batch.frame_id[b] if batch.frame_id else str(b)
+            frame["frame_id"] = batch.frame_id[b] if batch.frame_id else None
         return detections
 
     def predict_step(self, batch: Batch, batch_idx: int) -> list[dict[str, torch.Tensor]]:

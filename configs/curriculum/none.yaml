@@ -1,0 +1,4 @@
+name: none
+eta: 1.0
+epsilon: 0.05
+beta: null

@@ -1,0 +1,4 @@
+name: uncertainty
+eta: 1.0
+epsilon: 0.05
+beta: null

@@ -1,0 +1,3 @@
+name: early
+channels: 16
+layers: 2

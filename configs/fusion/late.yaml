@@ -1,0 +1,3 @@
+name: late
+channels: 16
+feature_layers: 2

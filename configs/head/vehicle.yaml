@@ -1,0 +1,5 @@
+name: vehicle
+hidden_channels: 64
+prior_probability: 0.01
+initial_dims: [4.5, 1.9]
+initial_scale: 1.0

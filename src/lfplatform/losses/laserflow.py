@@ -1,0 +1,65 @@
+"""The total LaserFlow training objective L_total = L_cls + lambda L_reg (paper Section III-C)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from lfplatform.curriculum.curricula import Curriculum
+from lfplatform.data.batch import Batch
+from lfplatform.losses.focal import focal_loss
+from lfplatform.losses.laplace import LossInputError
+from lfplatform.losses.trajectory import trajectory_loss
+from lfplatform.model.outputs import HeadOutput
+
+
+class LaserFlowLoss(nn.Module):
+    """Focal classification loss plus lambda times the corner KL regression loss.
+
+    The curriculum supplies the ground-truth scales b~_t and the per-step weights w_t for the current
+    alpha; the caller (the AlphaAnnealing callback) keeps alpha up to date.
+
+    Args:
+        lambda_reg: weight lambda of the regression loss (paper: 4).
+        gamma: focal-loss focusing parameter (paper: 2).
+        uncertainty: False trains means only (the "No Uncertainty" ablation: L1 on the rotated corners).
+    """
+
+    def __init__(self, lambda_reg: float = 4.0, gamma: float = 2.0, uncertainty: bool = True) -> None:
+        super().__init__()
+        if lambda_reg < 0:
+            raise LossInputError(f"LaserFlowLoss: lambda_reg must be >= 0, got {lambda_reg}")
+        if gamma < 0:
+            raise LossInputError(f"LaserFlowLoss: gamma must be >= 0, got {gamma}")
+        self.lambda_reg = float(lambda_reg)
+        self.gamma = float(gamma)
+        self.uncertainty = bool(uncertainty)
+
+    def forward(
+        self, out: HeadOutput, batch: Batch, cls_target: torch.Tensor, curriculum: Curriculum
+    ) -> dict[str, torch.Tensor]:
+        """Compute the losses of one batch.
+
+        Args:
+            out: head outputs, logits (B, C, H, W) and regression maps with T+1 steps.
+            batch: the batch the outputs were computed from.
+            cls_target: (B, H, W) int64 head-class index of each current-sweep pixel (0 background).
+            curriculum: provides ``gt_scale(device)`` and ``step_weights(device)``, each (T+1,).
+
+        Returns:
+            "total", "cls", "reg": scalars; "reg_t": (T+1,) unweighted regression loss per step.
+        """
+        device = out.logits.device
+        cls = focal_loss(out.logits, cls_target, batch.valid[:, 0], gamma=self.gamma)
+        reg, reg_t = trajectory_loss(
+            out,
+            batch,
+            cls_target,
+            gt_scale=curriculum.gt_scale(device),
+            step_weights=curriculum.step_weights(device),
+            uncertainty=self.uncertainty,
+        )
+        return {"total": cls + self.lambda_reg * reg, "cls": cls, "reg": reg, "reg_t": reg_t}
+
+    def extra_repr(self) -> str:
+        return f"lambda_reg={self.lambda_reg}, gamma={self.gamma}, uncertainty={self.uncertainty}"

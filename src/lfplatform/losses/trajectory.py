@@ -1,0 +1,149 @@
+"""The paper's regression loss L_reg: KL divergence between Laplace distributions on box corners over time.
+
+For every foreground pixel (head class > 0 with an object index) the per-pixel outputs are decoded into a
+box trajectory (:func:`lfplatform.decode.trajectories.decode_trajectories`, with theta the point's own
+azimuth atan2(y, x)), and the four BEV corners of the predicted and ground-truth boxes are compared at every
+step t = 0..T where the ground truth exists:
+
+- Frame. The corner errors at step t are rotated by R_{phi_t}^T, phi_t the *predicted* orientation at t, so x
+  is along-track and y cross-track; b^x_t scales the x errors and b^y_t the y errors of all four corners.
+  phi_t is detached for this rotation: it only picks the axes in which the scales are measured. With a
+  gradient through it the network could lower the loss by turning the frame until the error falls on the
+  axis with the larger predicted scale instead of correcting the box (the corners themselves still carry
+  the full gradient of phi_t).
+- Symmetry. The head predicts orientations modulo a half turn (increments in (-90, 90] deg) and a box is
+  unchanged by a half turn, but its corner order is not. Each pixel's prediction is therefore matched, per
+  step, to whichever of gt yaw and gt yaw + pi is closer to its predicted yaw (the nearest representative
+  modulo pi), so corner k of the prediction is compared with the geometrically corresponding GT corner.
+- Averaging. The divergence is averaged over the 8 dimensions (4 corners x 2) and over the (object, step)
+  pairs where the GT box is valid. Each pixel of an object gets weight 1 / (number of the object's
+  foreground pixels), so every object counts once, whatever its point count: near, densely sampled
+  objects do not drown far, sparse ones. This is the paper's 1 / (T N D) sum over objects.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from lfplatform.data.batch import Batch
+from lfplatform.decode.trajectories import decode_trajectories
+from lfplatform.geometry.boxes import box_corners, rotation_2d
+from lfplatform.geometry.projection import spherical_coordinates
+from lfplatform.losses.laplace import LossInputError, laplace_kl_from_log_scales
+from lfplatform.model.outputs import HeadOutput
+
+
+def _check_inputs(out: HeadOutput, batch: Batch, cls_target: torch.Tensor, gt_scale: torch.Tensor | None,
+                  step_weights: torch.Tensor | None) -> int:
+    """Validate shapes; returns the number of steps T+1."""
+    batch_size, _, height, width = out.logits.shape
+    if tuple(cls_target.shape) != (batch_size, height, width):
+        raise LossInputError(
+            f"trajectory_loss: cls_target must be (B, H, W) = {(batch_size, height, width)} like the logits, "
+            f"got {tuple(cls_target.shape)}"
+        )
+    if tuple(batch.obj_index.shape) != (batch_size, height, width):
+        raise LossInputError(
+            f"trajectory_loss: batch.obj_index is {tuple(batch.obj_index.shape)} but the head output is "
+            f"{(batch_size, height, width)}; the head must predict at the current sweep's resolution"
+        )
+    num_steps = out.displacement.shape[1]
+    if batch.boxes.shape[2] != num_steps:
+        raise LossInputError(
+            f"trajectory_loss: the head predicts {num_steps} steps but batch.boxes has {batch.boxes.shape[2]}; "
+            "set the head's number of time steps to the data's T+1"
+        )
+    for name, value in (("gt_scale", gt_scale), ("step_weights", step_weights)):
+        if value is not None and tuple(value.shape) != (num_steps,):
+            raise LossInputError(
+                f"trajectory_loss: {name} must have shape (T+1,) = ({num_steps},), got {tuple(value.shape)}; "
+                "build the curriculum with num_time_steps = T+1"
+            )
+    return num_steps
+
+
+def trajectory_loss(
+    out: HeadOutput,
+    batch: Batch,
+    cls_target: torch.Tensor,
+    gt_scale: torch.Tensor | None = None,
+    step_weights: torch.Tensor | None = None,
+    uncertainty: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """L_reg over the foreground pixels of a batch.
+
+    Args:
+        out: the head's outputs for B images of H x W pixels and T+1 steps.
+        batch: supplies xyz (current sweep, for the pixels' positions and azimuths), obj_index, boxes,
+            box_valid.
+        cls_target: (B, H, W) int64 head-class index of each pixel; pixels with class > 0 and
+            obj_index >= 0 are foreground.
+        gt_scale: (T+1,) ground-truth Laplace scale b~_t in metres (the curriculum's ``gt_scale()``);
+            required when ``uncertainty`` is True.
+        step_weights: (T+1,) per-step weights w_t (the curriculum's ``step_weights()``); None for all ones.
+        uncertainty: True for the KL divergence; False for the "No Uncertainty" ablation, an L1 loss on the
+            same rotated corners without scales.
+
+    Returns:
+        loss: scalar sum_{o,t} w_t v_ot l_ot / sum_{o,t} v_ot, l_ot the object's (pixel-averaged) loss at
+            step t and v_ot its GT validity; 0, still attached to every regression output, without foreground.
+        per_step: (T+1,) unweighted mean loss over the objects valid at each step (0 where none is),
+            still attached to the graph (detach it before logging).
+
+    Raises:
+        LossInputError: inconsistent shapes, a missing gt_scale, or an obj_index beyond batch.boxes.
+    """
+    num_steps = _check_inputs(out, batch, cls_target, gt_scale, step_weights)
+    if uncertainty and gt_scale is None:
+        raise LossInputError("trajectory_loss: uncertainty=True needs gt_scale (T+1,); pass curriculum.gt_scale()")
+    num_objects = batch.boxes.shape[1]
+    foreground = (cls_target > 0) & (batch.obj_index >= 0) & batch.valid[:, 0]
+    b_idx, row, col = torch.nonzero(foreground, as_tuple=True)
+    obj = batch.obj_index[b_idx, row, col]
+    if obj.numel() and int(obj.max()) >= num_objects:
+        raise LossInputError(
+            f"trajectory_loss: obj_index reaches {int(obj.max())} but batch.boxes holds {num_objects} objects"
+        )
+
+    pred = {name: value.float() for name, value in out.at_pixels(b_idx, row, col).items()}
+    xyz = batch.xyz[b_idx, 0, row, col].float()  # (P, 3)
+    _, azimuth, _ = spherical_coordinates(xyz)
+    traj = decode_trajectories(
+        xyz[:, :2], azimuth, pred["log_dims"], pred["displacement"], pred["rotation"], pred["log_scale"]
+    )
+    pred_corners = box_corners(traj.centers, traj.dims.unsqueeze(1).expand(-1, num_steps, -1), traj.yaw)
+
+    gt = batch.boxes[b_idx, obj].float()  # (P, T+1, 5)
+    gt_valid = batch.box_valid[b_idx, obj]  # (P, T+1)
+    pred_yaw = traj.yaw.detach()
+    gt_yaw = gt[..., 4] + math.pi * torch.round((pred_yaw - gt[..., 4]) / math.pi)
+    gt_corners = box_corners(gt[..., 0:2], gt[..., 2:4], gt_yaw)  # (P, T+1, 4, 2)
+
+    # R^T a - R^T b = R^T (a - b): rotating the corner error is rotating both corner sets.
+    to_track = rotation_2d(pred_yaw).transpose(-1, -2).unsqueeze(2)  # (P, T+1, 1, 2, 2)
+    error = torch.einsum("ptkij,ptkj->ptki", to_track, pred_corners - gt_corners)  # (P, T+1, 4, 2)
+    if uncertainty:
+        log_b_gt = torch.log(gt_scale.to(error)).view(1, num_steps, 1, 1)
+        per_dim = laplace_kl_from_log_scales(
+            torch.zeros_like(error), log_b_gt, error, pred["log_scale"].unsqueeze(2)
+        )
+    else:
+        per_dim = torch.abs(error)
+    per_point_step = per_dim.mean(dim=(2, 3))  # (P, T+1)
+
+    flat_object = b_idx * num_objects + obj
+    points_per_object = torch.bincount(flat_object, minlength=batch.boxes.shape[0] * num_objects)[flat_object]
+    weight = gt_valid.to(per_point_step) / points_per_object.to(per_point_step).unsqueeze(1)  # (P, T+1)
+    objects_per_step = weight.sum(dim=0)  # (T+1,) objects valid at each step
+    loss_per_step = (weight * per_point_step).sum(dim=0)  # (T+1,) summed over objects
+    per_step = loss_per_step / objects_per_step.clamp_min(1.0)
+    if step_weights is None:
+        step_weights = torch.ones(num_steps, dtype=per_step.dtype, device=per_step.device)
+    weighted = (step_weights.to(per_step) * loss_per_step).sum()
+    loss = weighted / objects_per_step.sum().clamp_min(1.0)
+    if not uncertainty:
+        # The scales get no loss here; a zero term keeps the parameters behind them in the graph for DDP.
+        loss = loss + 0.0 * out.log_scale.sum()
+    return loss, per_step

@@ -1,0 +1,172 @@
+"""LaserFlow's multi-sweep fusion (paper Sec. III-A, Fig. 3a) and its "No Transformer Network" ablation.
+
+Pipeline for a sample of S+1 sweeps (sweep 0 current):
+
+1. feature CNN, weights shared across sweeps, run on every sweep's own range image (batched over B*(S+1));
+2. ``proposed`` only: the transformer CNN, weights shared across sweeps, on each *previous* sweep's features
+   concatenated with its ego-motion features delta = R_theta^T [Delta^x_s, Delta^y_s] (batched over B*S);
+3. the previous sweeps' maps are warped into the current image frame (:func:`warp_to_current_frame`);
+4. output = concat(current features, then per previous sweep s = 1..S: warped features, warp mask).
+
+The transformer runs on the previous sweeps only: the paper says "the extracted features from the previous
+sweeps are concatenated with the corresponding ego-motion features and passed into another CNN" and that the
+result is "warped ... and concatenated with the current sweep's feature map". The current sweep is already
+in the target frame (its Delta is 0), so there is nothing for the transformer to undo.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from lfplatform.data.batch import Batch
+from lfplatform.data.sensor import SensorSpec
+from lfplatform.geometry.projection import column_to_azimuth
+from lfplatform.model.blocks import NetworkInputError, require_positive_int, residual_stack
+from lfplatform.model.fusion.base import Fusion
+from lfplatform.model.warp import warp_to_current_frame
+from lfplatform.registry import FUSION
+
+EGO_MOTION_FRAMES = ("local", "global")
+
+
+def ego_motion_features(
+    xyz: torch.Tensor, valid: torch.Tensor, sweep_to_current: torch.Tensor, frame: str = "local"
+) -> torch.Tensor:
+    """Per-pixel ego-motion features of N sweeps (paper Eq. 1).
+
+    Args:
+        xyz: (N, H, W, 3) points in each sweep's own frame.
+        valid: (N, H, W) bool.
+        sweep_to_current: (N, 4, 4) P_0 P_s^-1; its translation is Delta_s.
+        frame: ``local`` gives R_theta^T [Delta^x, Delta^y] with theta the point's azimuth on valid pixels and
+            the column-centre azimuth elsewhere; ``global`` gives [Delta^x, Delta^y] on every pixel.
+
+    Returns:
+        (N, 2, H, W) in the dtype of ``xyz``.
+    """
+    if frame not in EGO_MOTION_FRAMES:
+        raise NetworkInputError(f"ego_motion_frame must be one of {EGO_MOTION_FRAMES}, got {frame!r}")
+    n, h, w, _ = xyz.shape
+    delta = sweep_to_current[:, :2, 3].to(xyz.dtype)  # (N, 2)
+    delta_x = delta[:, 0].view(n, 1, 1).expand(n, h, w)
+    delta_y = delta[:, 1].view(n, 1, 1).expand(n, h, w)
+    if frame == "global":
+        return torch.stack([delta_x, delta_y], dim=1)
+    column_azimuth = column_to_azimuth(torch.arange(w, device=xyz.device), w).to(xyz.dtype)
+    point_azimuth = torch.atan2(xyz[..., 1], xyz[..., 0])
+    azimuth = torch.where(valid.bool(), point_azimuth, column_azimuth.view(1, 1, w))
+    cos, sin = torch.cos(azimuth), torch.sin(azimuth)
+    return torch.stack([cos * delta_x + sin * delta_y, -sin * delta_x + cos * delta_y], dim=1)
+
+
+class SweepFeatureFusion(Fusion):
+    """Shared per-sweep feature CNN, optional shared transformer CNN, warp, concat.
+
+    Args:
+        channels: kernels of every fusion convolution (16 in the paper).
+        feature_layers: residual blocks of the feature CNN.
+        transformer_layers: residual blocks of the transformer CNN; 0 means no transformer.
+        ego_motion_frame: ``local`` or ``global`` ego-motion features (transformer only).
+
+    out_channels = channels + S * (channels + 1).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        num_sweeps: int,
+        sensor: SensorSpec,
+        *,
+        channels: int,
+        feature_layers: int,
+        transformer_layers: int,
+        ego_motion_frame: str,
+    ) -> None:
+        super().__init__(in_channels, num_sweeps, sensor)
+        name = type(self).__name__
+        self.channels = require_positive_int(channels, "channels", name)
+        require_positive_int(feature_layers, "feature_layers", name)
+        if isinstance(transformer_layers, bool) or not isinstance(transformer_layers, int) or transformer_layers < 0:
+            raise NetworkInputError(f"{name}: transformer_layers must be an integer >= 0, got {transformer_layers!r}")
+        if ego_motion_frame not in EGO_MOTION_FRAMES:
+            raise NetworkInputError(
+                f"{name}: ego_motion_frame must be one of {EGO_MOTION_FRAMES}, got {ego_motion_frame!r}"
+            )
+        self.ego_motion_frame = ego_motion_frame
+        self.feature_net = residual_stack(in_channels, channels, feature_layers)
+        has_previous = num_sweeps > 1
+        self.transformer = (
+            residual_stack(channels + 2, channels, transformer_layers)
+            if transformer_layers > 0 and has_previous
+            else None
+        )
+        self.out_channels = channels + (num_sweeps - 1) * (channels + 1)
+
+    def forward(self, batch: Batch) -> torch.Tensor:
+        """batch (images (B, S+1, C, H, W), ...) -> (B, out_channels, H, W)."""
+        self.check_batch(batch)
+        b, s1, c, h, w = batch.images.shape
+        features = self.feature_net(batch.images.reshape(b * s1, c, h, w)).reshape(b, s1, self.channels, h, w)
+        current = features[:, 0]
+        num_previous = s1 - 1
+        if num_previous == 0:
+            return current
+        previous = features[:, 1:].reshape(b * num_previous, self.channels, h, w)
+        xyz = batch.xyz[:, 1:].reshape(b * num_previous, h, w, 3)
+        valid = batch.valid[:, 1:].reshape(b * num_previous, h, w)
+        poses = batch.sweep_to_current[:, 1:].reshape(b * num_previous, 4, 4)
+        if self.transformer is not None:
+            ego = ego_motion_features(xyz, valid, poses, self.ego_motion_frame).to(previous.dtype)
+            previous = self.transformer(torch.cat([previous, ego], dim=1))
+        warped, mask = warp_to_current_frame(previous, xyz, valid, poses, self.beam_elevations, w)
+        per_sweep = torch.cat([warped, mask], dim=1).reshape(b, num_previous * (self.channels + 1), h, w)
+        return torch.cat([current, per_sweep], dim=1)
+
+
+@FUSION.register("proposed")
+class ProposedFusion(SweepFeatureFusion):
+    """The paper's fusion: feature CNN -> (+ ego-motion) transformer CNN -> warp -> concat."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        num_sweeps: int,
+        sensor: SensorSpec,
+        channels: int = 16,
+        feature_layers: int = 2,
+        transformer_layers: int = 2,
+        ego_motion_frame: str = "local",
+    ) -> None:
+        require_positive_int(transformer_layers, "transformer_layers", type(self).__name__)
+        super().__init__(
+            in_channels,
+            num_sweeps,
+            sensor,
+            channels=channels,
+            feature_layers=feature_layers,
+            transformer_layers=transformer_layers,
+            ego_motion_frame=ego_motion_frame,
+        )
+
+
+@FUSION.register("late")
+class LateFusion(SweepFeatureFusion):
+    """The "No Transformer Network" ablation: feature CNN -> warp -> concat (no ego-motion features)."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        num_sweeps: int,
+        sensor: SensorSpec,
+        channels: int = 16,
+        feature_layers: int = 2,
+    ) -> None:
+        super().__init__(
+            in_channels,
+            num_sweeps,
+            sensor,
+            channels=channels,
+            feature_layers=feature_layers,
+            transformer_layers=0,
+            ego_motion_frame="local",
+        )

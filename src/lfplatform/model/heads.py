@@ -1,0 +1,119 @@
+"""Prediction heads (paper Sec. III-B; registry ``HEAD``, config group ``head/``).
+
+Per pixel the head predicts class logits and one class-agnostic box trajectory: log dims (l, w), and for
+t = 0..T displacements (d^x_t, d^y_t), rotations (cos 2 omega_t, sin 2 omega_t) and log-scales (s^x_t, s^y_t).
+
+The regression is shared across classes because a pixel lies on at most one object, whose class the
+classifier decides; per-class regression would multiply the outputs by the class count and leave the rare
+classes (bicycles) with a fraction of the regression signal, while the decoder only ever reads the outputs of
+the predicted class anyway.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from lfplatform.model.blocks import ConvBNReLU, NetworkInputError, require_positive_int
+from lfplatform.model.outputs import HeadOutput
+from lfplatform.registry import HEAD
+
+# Regression channel layout: log_dims (2), displacement (T+1, 2), rotation (T+1, 2), log-scale (T+1, 2).
+_PER_STEP_OUTPUTS = 3 * 2
+
+
+class PredictionHead(nn.Module):
+    """Classification branch and class-agnostic regression branch, each 3x3 conv-BN-ReLU then 1x1 conv.
+
+    Args:
+        in_channels: F, backbone channels.
+        num_time_steps: T+1, the current step plus T future steps.
+        hidden_channels: kernels of each branch's 3x3 convolution.
+        prior_probability: initial softmax probability of every foreground class (RetinaNet's pi), so that
+            the background-dominated loss does not swamp early training.
+        initial_dims: (length, width) in metres the dims output starts at (a typical passenger car).
+        initial_scale: Laplace scale b in metres the log-scales start at.
+
+    forward: features (B, F, H, W) -> HeadOutput with C = len(classes).
+    """
+
+    classes: tuple[str, ...] = ()
+
+    def __init__(
+        self,
+        in_channels: int,
+        num_time_steps: int,
+        hidden_channels: int = 64,
+        prior_probability: float = 0.01,
+        initial_dims: Sequence[float] = (4.5, 1.9),
+        initial_scale: float = 1.0,
+    ) -> None:
+        super().__init__()
+        name = type(self).__name__
+        if len(self.classes) < 2 or self.classes[0] != "background":
+            raise NetworkInputError(f"{name}: classes must start with 'background' and name >= 1 object class")
+        require_positive_int(in_channels, "in_channels", name)
+        self.num_time_steps = require_positive_int(num_time_steps, "num_time_steps", name)
+        require_positive_int(hidden_channels, "hidden_channels", name)
+        num_foreground = len(self.classes) - 1
+        if not 0.0 < prior_probability < 1.0 / num_foreground:
+            raise NetworkInputError(
+                f"{name}: prior_probability must lie in (0, {1.0 / num_foreground:g}), got {prior_probability!r}"
+            )
+        initial_dims = tuple(float(d) for d in initial_dims)
+        if len(initial_dims) != 2 or min(initial_dims) <= 0 or initial_scale <= 0:
+            raise NetworkInputError(
+                f"{name}: initial_dims must be two positive metres (length, width) and initial_scale positive"
+            )
+        self.class_branch = nn.Sequential(
+            ConvBNReLU(in_channels, hidden_channels), nn.Conv2d(hidden_channels, len(self.classes), 1)
+        )
+        self.regression_branch = nn.Sequential(
+            ConvBNReLU(in_channels, hidden_channels),
+            nn.Conv2d(hidden_channels, 2 + _PER_STEP_OUTPUTS * num_time_steps, 1),
+        )
+        self._initialise(prior_probability, initial_dims, initial_scale)
+
+    def _initialise(self, prior_probability: float, initial_dims: tuple[float, float], initial_scale: float) -> None:
+        classifier, regressor = self.class_branch[-1], self.regression_branch[-1]
+        for layer in (classifier, regressor):
+            nn.init.normal_(layer.weight, std=0.01)
+            nn.init.zeros_(layer.bias)
+        # softmax(0, b, ..., b) gives every foreground class probability pi when b = log(pi / (1 - (C-1) pi))
+        num_foreground = len(self.classes) - 1
+        with torch.no_grad():
+            classifier.bias[1:] = math.log(prior_probability / (1.0 - num_foreground * prior_probability))
+            regressor.bias[:2] = torch.log(torch.tensor(initial_dims))
+            steps = regressor.bias[2:].view(3, self.num_time_steps, 2)  # displacement, rotation, log-scale
+            steps[1, :, 0] = 1.0  # (cos 2 omega, sin 2 omega) = (1, 0): no rotation w.r.t. the azimuth
+            steps[2] = math.log(initial_scale)
+
+    def forward(self, features: torch.Tensor) -> HeadOutput:
+        b, _, h, w = features.shape
+        steps = self.num_time_steps
+        regression = self.regression_branch(features)
+        per_step = regression[:, 2:].reshape(b, 3, steps, 2, h, w)
+        return HeadOutput(
+            logits=self.class_branch(features),
+            log_dims=regression[:, :2],
+            displacement=per_step[:, 0],
+            rotation=per_step[:, 1],
+            log_scale=per_step[:, 2],
+        )
+
+
+@HEAD.register("vehicle")
+class VehicleHead(PredictionHead):
+    """Vehicles only (the paper's ATG4D / nuScenes vehicle models)."""
+
+    classes = ("background", "vehicle")
+
+
+@HEAD.register("multiclass")
+class MulticlassHead(PredictionHead):
+    """Vehicles, pedestrians and bicycles with one network (paper Sec. IV, multi-class)."""
+
+    classes = ("background", "vehicle", "pedestrian", "bicycle")

@@ -1,0 +1,384 @@
+"""Tests of the LaserFlow training objectives: Laplace KL, focal loss, corner trajectory loss, total loss."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from lfplatform.curriculum import NoCurriculum, UncertaintyCurriculum
+from lfplatform.data.batch import Batch
+from lfplatform.decode.trajectories import decode_trajectories, encode_trajectories
+from lfplatform.geometry.boxes import rotation_2d
+from lfplatform.losses import LaserFlowLoss, LossInputError, focal_loss, laplace_kl, trajectory_loss
+from lfplatform.model.outputs import HeadOutput
+
+
+# --------------------------------------------------------------------------------------------- Laplace KL
+
+
+def _kl_by_integration(mu_gt: float, b_gt: float, mu: float, b: float) -> float:
+    x = np.linspace(-80.0, 80.0, 2_000_001)
+    log_p = -math.log(2 * b_gt) - np.abs(x - mu_gt) / b_gt
+    log_q = -math.log(2 * b) - np.abs(x - mu) / b
+    return float(np.trapz(np.exp(log_p) * (log_p - log_q), x))
+
+
+@pytest.mark.parametrize(
+    "mu_gt, b_gt, mu, b",
+    [(0.3, 0.5, -0.7, 1.2), (0.0, 2.0, 1.0, 0.3), (1.5, 0.2, 1.5, 0.9), (-2.0, 1.0, 3.0, 4.0)],
+)
+def test_laplace_kl_matches_numerical_integration(mu_gt, b_gt, mu, b):
+    value = laplace_kl(torch.tensor(mu_gt, dtype=torch.float64), b_gt, torch.tensor(mu, dtype=torch.float64), b)
+    assert value.item() == pytest.approx(_kl_by_integration(mu_gt, b_gt, mu, b), rel=1e-5, abs=1e-7)
+
+
+def test_laplace_kl_zero_for_equal_distributions_and_positive_otherwise():
+    mu = torch.tensor([0.0, 1.0, -3.0])
+    b = torch.tensor([0.1, 1.0, 5.0])
+    assert torch.allclose(laplace_kl(mu, b, mu, b), torch.zeros(3), atol=1e-7)
+    assert (laplace_kl(mu, b, mu + 0.2, b * 1.5) > 0).all()
+
+
+def test_laplace_kl_broadcasts_and_log_b_matches_b():
+    mu_gt = torch.zeros(4, 1)
+    mu = torch.linspace(-1, 1, 3)
+    b = torch.tensor([0.2, 0.5, 1.0])
+    by_scale = laplace_kl(mu_gt, 0.3, mu, b)
+    by_log = laplace_kl(mu_gt, 0.3, mu, log_b=torch.log(b))
+    assert by_scale.shape == (4, 3)
+    assert torch.allclose(by_scale, by_log)
+
+
+def test_laplace_kl_gradient_matches_closed_form():
+    mu_gt = torch.tensor([0.0, 0.5, -1.0, 2.0], dtype=torch.float64)
+    b_gt = torch.tensor([0.3, 1.0, 0.05, 2.0], dtype=torch.float64)
+    b = torch.tensor([0.7, 0.4, 1.5, 2.0], dtype=torch.float64)
+    mu = torch.tensor([0.4, -0.2, -0.9, 7.0], dtype=torch.float64, requires_grad=True)
+    laplace_kl(mu_gt, b_gt, mu, b).sum().backward()
+    error = (mu - mu_gt).detach()
+    closed_form = torch.sign(error) / b * (1 - torch.exp(-error.abs() / b_gt))
+    assert torch.allclose(mu.grad, closed_form, rtol=1e-10)
+
+
+def test_laplace_kl_is_stable_at_extremes():
+    mu_gt = torch.zeros(3)
+    b_gt = torch.full((3,), 1e-6, requires_grad=True)
+    mu = torch.tensor([1e4, -1e4, 0.0], requires_grad=True)
+    log_b = torch.tensor([0.0, math.log(1e-6), math.log(1e-6)], requires_grad=True)
+    value = laplace_kl(mu_gt, b_gt, mu, log_b=log_b)
+    value.sum().backward()
+    for tensor in (value, mu.grad, b_gt.grad, log_b.grad):
+        assert torch.isfinite(tensor).all()
+    # exp(-d / b~) underflows to 0: KL = log(b / b~) + d / b - 1.
+    assert value[0].item() == pytest.approx(math.log(1e6) + 1e4 - 1, rel=1e-6)
+    assert value[1].item() == pytest.approx(1e10, rel=1e-5)
+    assert value[2].item() == pytest.approx(0.0, abs=1e-6)
+    assert mu.grad[0].item() == pytest.approx(1.0)
+
+
+def test_laplace_kl_rejects_bad_scales():
+    with pytest.raises(LossInputError, match="b_gt must be > 0"):
+        laplace_kl(torch.zeros(2), torch.tensor([1.0, 0.0]), torch.zeros(2), torch.ones(2))
+    with pytest.raises(LossInputError, match="predicted scale b must be > 0"):
+        laplace_kl(torch.zeros(2), 1.0, torch.zeros(2), torch.tensor([1.0, -1.0]))
+    with pytest.raises(LossInputError, match="exactly one of b"):
+        laplace_kl(torch.zeros(2), 1.0, torch.zeros(2), torch.ones(2), log_b=torch.zeros(2))
+    assert issubclass(LossInputError, ValueError)
+
+
+# --------------------------------------------------------------------------------------------- focal loss
+
+
+def test_focal_loss_matches_hand_computation():
+    logits = torch.tensor([[1.0, 2.0, 0.0], [0.5, -1.0, 3.0], [0.0, 0.0, 0.0]]).T.reshape(1, 3, 1, 3)
+    target = torch.tensor([[[1, 0, 2]]])
+    valid = torch.tensor([[[True, True, False]]])
+    expected = []
+    for pixel, cls in ((0, 1), (1, 0)):
+        z = logits[0, :, 0, pixel].tolist()
+        p = math.exp(z[cls]) / sum(math.exp(v) for v in z)
+        expected.append(-((1 - p) ** 2) * math.log(p))
+    assert focal_loss(logits, target, valid, gamma=2.0).item() == pytest.approx(sum(expected) / 2, rel=1e-6)
+
+
+def test_focal_loss_with_gamma_zero_is_cross_entropy_over_valid_pixels():
+    generator = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 4, 3, 5, generator=generator)
+    target = torch.randint(0, 4, (2, 3, 5), generator=generator)
+    valid = torch.rand(2, 3, 5, generator=generator) > 0.4
+    reference = F.cross_entropy(logits.permute(0, 2, 3, 1)[valid], target[valid])
+    assert focal_loss(logits, target, valid, gamma=0.0).item() == pytest.approx(reference.item(), rel=1e-6)
+
+
+def test_focal_loss_ignores_invalid_pixels_and_down_weights_easy_ones():
+    generator = torch.Generator().manual_seed(1)
+    logits = torch.randn(1, 3, 2, 4, generator=generator)
+    target = torch.randint(0, 3, (1, 2, 4), generator=generator)
+    valid = torch.ones(1, 2, 4, dtype=torch.bool)
+    valid[0, 1] = False
+    changed_logits, changed_target = logits.clone(), target.clone()
+    changed_logits[0, :, 1] = 50.0 * torch.randn(3, 4, generator=generator)
+    changed_target[0, 1] = -7  # garbage where there is no point
+    assert focal_loss(logits, target, valid).item() == pytest.approx(
+        focal_loss(changed_logits, changed_target, valid).item()
+    )
+    assert focal_loss(logits, target, valid, gamma=2.0) < focal_loss(logits, target, valid, gamma=0.0)
+
+
+def test_focal_loss_without_valid_pixels_is_zero_and_attached():
+    logits = torch.randn(1, 2, 2, 2, requires_grad=True)
+    loss = focal_loss(logits, torch.zeros(1, 2, 2, dtype=torch.long), torch.zeros(1, 2, 2, dtype=torch.bool))
+    loss.backward()
+    assert loss.item() == 0.0 and logits.grad is not None and torch.isfinite(logits.grad).all()
+
+
+def test_focal_loss_gamma_zero_gradient_is_finite_at_certainty():
+    logits = torch.tensor([[200.0, -200.0]]).reshape(1, 2, 1, 1).requires_grad_()
+    focal_loss(logits, torch.zeros(1, 1, 1, dtype=torch.long), torch.ones(1, 1, 1, dtype=torch.bool), 0.0).backward()
+    assert torch.isfinite(logits.grad).all()
+
+
+def test_focal_loss_rejects_bad_input():
+    logits = torch.zeros(1, 3, 2, 2)
+    valid = torch.ones(1, 2, 2, dtype=torch.bool)
+    with pytest.raises(LossInputError, match=r"\[0, 3\)"):
+        focal_loss(logits, torch.full((1, 2, 2), 3), valid)
+    with pytest.raises(LossInputError, match="must be \\(B, H, W\\)"):
+        focal_loss(logits, torch.zeros(1, 2, 3, dtype=torch.long), valid)
+    with pytest.raises(LossInputError, match="int64"):
+        focal_loss(logits, torch.zeros(1, 2, 2, dtype=torch.int32), valid)
+    with pytest.raises(LossInputError, match="gamma"):
+        focal_loss(logits, torch.zeros(1, 2, 2, dtype=torch.long), valid, gamma=-1.0)
+
+
+# --------------------------------------------------------------------------------------- trajectory loss
+
+NUM_STEPS = 3
+HEIGHT, WIDTH = 2, 8
+
+
+def _object_track(x: float, y: float, yaw: float, speed: float, yaw_rate: float, length=4.0, width=1.8):
+    """(T+1, 5) boxes of an object moving along its heading."""
+    t = torch.arange(NUM_STEPS, dtype=torch.float32)
+    yaws = yaw + yaw_rate * t
+    xs = x + speed * t * math.cos(yaw)
+    ys = y + speed * t * math.sin(yaw)
+    return torch.stack([xs, ys, torch.full_like(t, length), torch.full_like(t, width), yaws], dim=-1)
+
+
+def _make_case(tracks, pixels, scale=0.05, batch_size=1):
+    """Batch + perfect HeadOutput (leaf tensors) for objects ``tracks`` and foreground ``pixels``.
+
+    Args:
+        tracks: list per sample of lists of (T+1, 5) tracks.
+        pixels: list of (sample, row, col, object index); each pixel's point lies near its object's centre.
+        scale: predicted Laplace scale b (both axes, all steps).
+    """
+    num_objects = max(len(t) for t in tracks)
+    boxes = torch.zeros(batch_size, num_objects, NUM_STEPS, 5)
+    box_valid = torch.zeros(batch_size, num_objects, NUM_STEPS, dtype=torch.bool)
+    box_class = torch.zeros(batch_size, num_objects, dtype=torch.long)
+    for b, sample_tracks in enumerate(tracks):
+        for k, track in enumerate(sample_tracks):
+            boxes[b, k], box_valid[b, k], box_class[b, k] = track, True, 1
+    xyz = torch.zeros(batch_size, 1, HEIGHT, WIDTH, 3)
+    valid = torch.zeros(batch_size, 1, HEIGHT, WIDTH, dtype=torch.bool)
+    cls = torch.zeros(batch_size, HEIGHT, WIDTH, dtype=torch.long)
+    obj_index = torch.full((batch_size, HEIGHT, WIDTH), -1, dtype=torch.long)
+    log_dims = torch.zeros(batch_size, 2, HEIGHT, WIDTH)
+    displacement = torch.zeros(batch_size, NUM_STEPS, 2, HEIGHT, WIDTH)
+    rotation = torch.zeros(batch_size, NUM_STEPS, 2, HEIGHT, WIDTH)
+    rotation[:, :, 0] = 1.0
+    for b, row, col, k in pixels:
+        offset = torch.tensor([0.3 * (col % 3) - 0.3, 0.2 * row - 0.1])
+        point = boxes[b, k, 0, :2] + offset
+        xyz[b, 0, row, col] = torch.tensor([point[0], point[1], 0.5])
+        valid[b, 0, row, col], cls[b, row, col], obj_index[b, row, col] = True, 1, k
+        azimuth = torch.atan2(point[1], point[0]).reshape(1)
+        ld, disp, rot = encode_trajectories(
+            point.reshape(1, 2), azimuth, boxes[b, k, :, :2][None], boxes[b, k, :, 4][None], boxes[b, k, 0, 2:4][None]
+        )
+        log_dims[b, :, row, col], displacement[b, :, :, row, col], rotation[b, :, :, row, col] = ld[0], disp[0], rot[0]
+    batch = Batch(
+        images=torch.zeros(batch_size, 1, 3, HEIGHT, WIDTH),
+        xyz=xyz,
+        valid=valid,
+        sweep_to_current=torch.eye(4).expand(batch_size, 1, 4, 4).clone(),
+        cls=cls,
+        obj_index=obj_index,
+        boxes=boxes,
+        box_valid=box_valid,
+        box_class=box_class,
+    )
+    out = HeadOutput(
+        logits=torch.zeros(batch_size, 2, HEIGHT, WIDTH, requires_grad=True),
+        log_dims=log_dims.requires_grad_(),
+        displacement=displacement.requires_grad_(),
+        rotation=rotation.requires_grad_(),
+        log_scale=torch.full((batch_size, NUM_STEPS, 2, HEIGHT, WIDTH), math.log(scale), requires_grad=True),
+    )
+    return batch, out
+
+
+def _shift_along_track(out, batch, pixel, step, along, cross):
+    """Move the predicted centre at ``step`` (and so all later ones) by (along, cross) in the object's frame."""
+    b, row, col, k = pixel
+    yaw = batch.boxes[b, k, step, 4]
+    world = rotation_2d(yaw) @ torch.tensor([along, cross])
+    azimuth = torch.atan2(batch.xyz[b, 0, row, col, 1], batch.xyz[b, 0, row, col, 0])
+    with torch.no_grad():
+        out.displacement[b, step, :, row, col] += rotation_2d(azimuth).T @ world
+
+
+# Object 2 heads > 90 deg away from its points' azimuth: its prediction decodes to gt yaw - pi.
+TRACKS = [
+    [
+        _object_track(10.0, 3.0, 0.4, 1.5, 0.1),
+        _object_track(-6.0, 8.0, 2.5, 0.8, -0.2),
+        _object_track(12.0, -4.0, 2.0, 1.0, 0.15),
+    ]
+]
+
+
+def test_perfect_prediction_with_matching_scales_gives_zero_loss():
+    pixels = [(0, 0, 1, 0), (0, 0, 2, 0), (0, 1, 5, 1), (0, 1, 6, 2)]
+    batch, out = _make_case(TRACKS, pixels, scale=0.01)
+    point = batch.xyz[0, 0, 1, 6]
+    decoded = decode_trajectories(
+        point[None, :2], torch.atan2(point[1], point[0])[None], out.log_dims[0, :, 1, 6][None],
+        out.displacement[0, :, :, 1, 6][None], out.rotation[0, :, :, 1, 6][None], out.log_scale[0, :, :, 1, 6][None],
+    )
+    assert torch.allclose(decoded.yaw[0], batch.boxes[0, 2, :, 4] - math.pi, atol=1e-5)  # the half-turn case
+    loss, per_step = trajectory_loss(out, batch, batch.cls, gt_scale=torch.full((NUM_STEPS,), 0.01))
+    assert loss.item() == pytest.approx(0.0, abs=1e-4)
+    assert torch.allclose(per_step, torch.zeros(NUM_STEPS), atol=1e-4)
+    l1, _ = trajectory_loss(out, batch, batch.cls, uncertainty=False)
+    assert l1.item() == pytest.approx(0.0, abs=1e-4)
+
+
+def test_loss_is_invariant_to_points_per_object():
+    pixels = [(0, 0, 1, 0), (0, 1, 5, 1)]
+    shifts = [(1, 0.4, -0.1), (2, 0.0, 0.3)]  # (step, along, cross) per pixel
+    gt_scale = torch.full((NUM_STEPS,), 0.05)
+    batch, out = _make_case(TRACKS, pixels)
+    for pixel, shift in zip(pixels, shifts):
+        _shift_along_track(out, batch, pixel, *shift)
+    loss, per_step = trajectory_loss(out, batch, batch.cls, gt_scale)
+
+    # Duplicate object 0's pixel (point and prediction) into three more pixels.
+    for target_col in (2, 3, 7):
+        for name in ("log_dims", "displacement", "rotation", "log_scale"):
+            tensor = getattr(out, name)
+            with torch.no_grad():
+                tensor[..., 0, target_col] = tensor[..., 0, 1]
+        batch.xyz[0, 0, 0, target_col] = batch.xyz[0, 0, 0, 1]
+        batch.valid[0, 0, 0, target_col] = True
+        batch.cls[0, 0, target_col] = 1
+        batch.obj_index[0, 0, target_col] = 0
+    loss_dup, per_step_dup = trajectory_loss(out, batch, batch.cls, gt_scale)
+    assert loss_dup.item() == pytest.approx(loss.item(), rel=1e-6)
+    assert torch.allclose(per_step_dup, per_step, rtol=1e-6)
+
+    # Every object counts once: the loss is the mean of the single-object losses.
+    singles = []
+    for pixel, shift in zip(pixels, shifts):
+        batch_one, out_one = _make_case(TRACKS, [pixel])
+        _shift_along_track(out_one, batch_one, pixel, *shift)
+        singles.append(trajectory_loss(out_one, batch_one, batch_one.cls, gt_scale)[0].item())
+    assert loss.item() == pytest.approx(sum(singles) / 2, rel=1e-5)
+
+
+@pytest.mark.parametrize("along, cross", [(0.3, 0.0), (0.0, 0.3)])
+def test_along_and_cross_track_errors_use_their_own_scale(along, cross):
+    pixel = (0, 0, 1, 0)
+    batch, out = _make_case(TRACKS, [pixel])
+    _shift_along_track(out, batch, pixel, NUM_STEPS - 1, along, cross)  # only the last step moves
+    b_x, b_y, b_gt = 0.2, 0.7, 0.05
+    with torch.no_grad():
+        out.log_scale[:, :, 0] = math.log(b_x)
+        out.log_scale[:, :, 1] = math.log(b_y)
+    loss, per_step = trajectory_loss(out, batch, batch.cls, torch.full((NUM_STEPS,), b_gt))
+    def kl(error: float, b: float) -> float:
+        return laplace_kl(torch.tensor(0.0), b_gt, torch.tensor(error), torch.tensor(b)).item()
+
+    # Mean over 4 corners x 2 axes; every corner carries the same along- and cross-track error.
+    expected_last = (kl(along, b_x) + kl(cross, b_y)) / 2
+    expected_still = (kl(0.0, b_x) + kl(0.0, b_y)) / 2
+    assert per_step[-1].item() == pytest.approx(expected_last, rel=1e-4)
+    assert torch.allclose(per_step[:-1], torch.full((NUM_STEPS - 1,), expected_still), rtol=1e-4, atol=1e-6)
+    assert loss.item() == pytest.approx(per_step.mean().item(), rel=1e-5)
+
+    l1, l1_step = trajectory_loss(out, batch, batch.cls, uncertainty=False)
+    assert l1_step[-1].item() == pytest.approx((along + cross) / 2, rel=1e-4)
+    assert l1.item() == pytest.approx((along + cross) / 2 / NUM_STEPS, rel=1e-4)
+
+
+def test_invalid_steps_are_ignored_and_step_weights_apply():
+    pixel = (0, 0, 1, 0)
+    batch, out = _make_case(TRACKS, [pixel, (0, 1, 5, 1)])
+    _shift_along_track(out, batch, pixel, 2, 5.0, 0.0)
+    batch.box_valid[0, 0, 2] = False
+    loss, per_step = trajectory_loss(out, batch, batch.cls, uncertainty=False)
+    assert loss.item() == pytest.approx(0.0, abs=1e-4)
+    _shift_along_track(out, batch, pixel, 1, 0.2, 0.0)  # moves steps 1 and 2; step 2 is not labelled
+    weights = torch.tensor([0.5, 2.0, 0.5])
+    loss, per_step = trajectory_loss(out, batch, batch.cls, step_weights=weights, uncertainty=False)
+    # Step 1: two objects valid, one with L1 0.1 -> 0.05. Pairs valid: 2 + 2 + 1 = 5.
+    assert per_step[1].item() == pytest.approx(0.05, rel=1e-4)
+    assert loss.item() == pytest.approx(2.0 * 0.1 / 5, rel=1e-4)
+
+
+def test_no_foreground_gives_zero_loss_attached_to_every_output():
+    for uncertainty in (True, False):
+        batch, out = _make_case(TRACKS, [])
+        loss, per_step = trajectory_loss(out, batch, batch.cls, torch.full((NUM_STEPS,), 0.05), uncertainty=uncertainty)
+        loss.backward()
+        assert loss.item() == 0.0 and per_step.shape == (NUM_STEPS,)
+        for name in ("log_dims", "displacement", "rotation", "log_scale"):
+            assert getattr(out, name).grad is not None, name
+
+
+def test_trajectory_loss_rejects_inconsistent_inputs():
+    batch, out = _make_case(TRACKS, [(0, 0, 1, 0)])
+    with pytest.raises(LossInputError, match="gt_scale must have shape"):
+        trajectory_loss(out, batch, batch.cls, torch.full((NUM_STEPS + 1,), 0.05))
+    with pytest.raises(LossInputError, match="needs gt_scale"):
+        trajectory_loss(out, batch, batch.cls)
+    with pytest.raises(LossInputError, match="cls_target must be"):
+        trajectory_loss(out, batch, batch.cls[:, :1], torch.full((NUM_STEPS,), 0.05))
+    batch.obj_index[0, 0, 1] = 5
+    with pytest.raises(LossInputError, match="obj_index reaches 5"):
+        trajectory_loss(out, batch, batch.cls, torch.full((NUM_STEPS,), 0.05))
+
+
+# ----------------------------------------------------------------------------------------- total loss
+
+
+def test_laserflow_loss_combines_terms_with_curriculum():
+    pixel = (0, 0, 1, 0)
+    batch, out = _make_case(TRACKS, [pixel, (0, 1, 5, 1)], scale=1.5)
+    _shift_along_track(out, batch, pixel, 1, 0.3, 0.1)
+    curriculum = UncertaintyCurriculum(NUM_STEPS)
+    curriculum.set_alpha(0.5)
+    losses = LaserFlowLoss(lambda_reg=4.0, gamma=2.0)(out, batch, batch.cls, curriculum)
+    assert set(losses) == {"total", "cls", "reg", "reg_t"} and losses["reg_t"].shape == (NUM_STEPS,)
+    cls = focal_loss(out.logits, batch.cls, batch.valid[:, 0], 2.0)
+    reg, _ = trajectory_loss(out, batch, batch.cls, curriculum.gt_scale())
+    assert losses["cls"].item() == pytest.approx(cls.item())
+    assert losses["reg"].item() == pytest.approx(reg.item())
+    assert losses["total"].item() == pytest.approx(cls.item() + 4.0 * reg.item())
+    # A wider ground truth on the later steps lowers their loss (for a non-underestimating prediction).
+    assert losses["reg"] < LaserFlowLoss()(out, batch, batch.cls, NoCurriculum(NUM_STEPS))["reg"]
+    losses["total"].backward()
+    assert all(torch.isfinite(t.grad).all() for t in (out.logits, out.displacement, out.log_scale))
+
+
+def test_laserflow_loss_validates_parameters():
+    with pytest.raises(LossInputError, match="lambda_reg"):
+        LaserFlowLoss(lambda_reg=-1.0)
+    with pytest.raises(LossInputError, match="gamma"):
+        LaserFlowLoss(gamma=-0.5)

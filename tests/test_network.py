@@ -1,0 +1,231 @@
+"""The LaserFlow network: fusions, backbone, heads and their composition from the shipped configs."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from lfplatform.data.batch import Batch
+from lfplatform.data.sensor import SensorSpec
+from lfplatform.geometry.projection import project_to_pixels
+from lfplatform.model.backbone import RangeUNet
+from lfplatform.model.blocks import NetworkInputError
+from lfplatform.model.fusion import EarlyFusion, LateFusion, ProposedFusion, ego_motion_features
+from lfplatform.model.heads import MulticlassHead, VehicleHead
+from lfplatform.model.network import LaserFlowNet, build_network
+from lfplatform.model.warp import warp_to_current_frame
+from lfplatform.registry import RegistryError
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+B, SWEEPS, H, W, STEPS = 2, 3, 8, 64, 4
+SENSOR = SensorSpec("test8", tuple(np.linspace(8.0, -20.0, H)), W, max_range=60.0)
+SMALL_BACKBONE = {"channels": 8, "num_stages": 3, "blocks_per_stage": 1}
+
+
+def _pose(yaw: float, dx: float, dy: float) -> torch.Tensor:
+    pose = torch.eye(4)
+    pose[:2, :2] = torch.tensor([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+    pose[0, 3], pose[1, 3] = dx, dy
+    return pose
+
+
+def make_batch(seed: int = 0, channels: int = 3) -> Batch:
+    """B samples of SWEEPS sweeps, points at pixel centres, ego driving forward ~1 m per sweep."""
+    gen = torch.Generator().manual_seed(seed)
+    rows, cols = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    azimuth = math.pi - (cols + 0.5) * 2 * math.pi / W
+    elevation = SENSOR.elevations()[rows]
+    ranges = 3.0 + 40.0 * torch.rand(B, SWEEPS, H, W, generator=gen)
+    valid = torch.rand(B, SWEEPS, H, W, generator=gen) < 0.8
+    xyz = torch.stack(
+        [ranges * torch.cos(elevation) * torch.cos(azimuth), ranges * torch.cos(elevation) * torch.sin(azimuth),
+         ranges * torch.sin(elevation)], dim=-1,
+    ) * valid[..., None]
+    intensity = torch.rand(B, SWEEPS, H, W, generator=gen)
+    planes = [ranges * valid, intensity * valid, valid.float()]
+    planes += [torch.rand(B, SWEEPS, H, W, generator=gen) * valid for _ in range(channels - 3)]
+    poses = torch.stack(
+        [torch.stack([_pose(0.02 * s * (b + 1), 1.0 * s, 0.1 * s * b) for s in range(SWEEPS)]) for b in range(B)]
+    )
+    names = ("range", "intensity", "valid", "height", "on_road")[:channels]
+    return Batch(
+        images=torch.stack(planes, dim=2), xyz=xyz, valid=valid, sweep_to_current=poses,
+        cls=torch.zeros(B, H, W, dtype=torch.long), obj_index=torch.full((B, H, W), -1),
+        boxes=torch.zeros(B, 1, STEPS, 5), box_valid=torch.zeros(B, 1, STEPS, dtype=torch.bool),
+        box_class=torch.zeros(B, 1, dtype=torch.long), frame_id=[f"s{b}" for b in range(B)], channel_names=names,
+    )
+
+
+def _config(group: str, name: str) -> dict:
+    return OmegaConf.to_container(OmegaConf.load(CONFIGS / group / f"{name}.yaml"))
+
+
+@pytest.mark.parametrize("head_name", ["vehicle", "multiclass"])
+@pytest.mark.parametrize("fusion_name", ["proposed", "late", "early"])
+def test_shapes_and_every_parameter_gets_a_finite_gradient(fusion_name, head_name):
+    torch.manual_seed(0)
+    batch = make_batch(channels=5)
+    fusion_cfg, head_cfg = _config("fusion", fusion_name), _config("head", head_name)
+    assert fusion_cfg["name"] == fusion_name and head_cfg["name"] == head_name
+    net = build_network(
+        OmegaConf.create(fusion_cfg), SMALL_BACKBONE, head_cfg,
+        in_channels=5, num_sweeps=SWEEPS, num_time_steps=STEPS, sensor=SENSOR,
+    )
+    out = net(batch)
+    num_classes = len(net.classes)
+    assert num_classes == (2 if head_name == "vehicle" else 4)
+    assert out.logits.shape == (B, num_classes, H, W)
+    assert out.log_dims.shape == (B, 2, H, W)
+    for name in ("displacement", "rotation", "log_scale"):
+        assert getattr(out, name).shape == (B, STEPS, 2, H, W)
+    loss = sum((torch.randn_like(t) * t).sum() for t in vars(out).values())
+    loss.backward()
+    for name, parameter in net.named_parameters():
+        assert parameter.grad is not None, f"{name} got no gradient"
+        assert torch.isfinite(parameter.grad).all(), f"{name} has a non-finite gradient"
+    assert sum(p.grad.abs().sum() for p in net.fusion.parameters()) > 0
+
+
+def test_proposed_output_is_current_features_then_warped_features_and_masks():
+    torch.manual_seed(0)
+    batch = make_batch()
+    fusion = ProposedFusion(3, SWEEPS, SENSOR, channels=6).eval()
+    calls = []
+    fusion.feature_net.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    fused = fusion(batch)
+    assert calls == [B * SWEEPS]  # the shared feature CNN runs once over all sweeps
+    assert fusion.out_channels == 6 + (SWEEPS - 1) * 7 == fused.shape[1]
+    prev_xyz = batch.xyz[:, 1:].reshape(-1, H, W, 3)
+    prev_valid = batch.valid[:, 1:].reshape(-1, H, W)
+    prev_poses = batch.sweep_to_current[:, 1:].reshape(-1, 4, 4)
+    _, mask = warp_to_current_frame(
+        torch.zeros(B * (SWEEPS - 1), 1, H, W), prev_xyz, prev_valid, prev_poses, SENSOR.elevations(), W
+    )
+    mask = mask.reshape(B, SWEEPS - 1, H, W)
+    for s in range(SWEEPS - 1):
+        start = 6 + s * 7
+        assert torch.equal(fused[:, start + 6], mask[:, s])
+        assert (fused[:, start : start + 6] * (1 - mask[:, s : s + 1]) == 0).all()
+    assert 0.5 < mask.mean() < 1.0
+
+
+def test_ego_motion_features_reference_numbers():
+    xyz = torch.zeros(1, 1, 4, 3)
+    xyz[0, 0, 0] = torch.tensor([0.0, 5.0, 1.0])  # azimuth +90 deg
+    xyz[0, 0, 1] = torch.tensor([-3.0, 0.0, 0.0])  # azimuth 180 deg
+    valid = torch.tensor([[[True, True, False, False]]])
+    pose = _pose(0.3, 2.0, 0.5).unsqueeze(0)
+    local = ego_motion_features(xyz, valid, pose, "local")[0, :, 0]  # (2, W)
+    global_ = ego_motion_features(xyz, valid, pose, "global")[0, :, 0]
+    assert torch.allclose(global_, torch.tensor([[2.0] * 4, [0.5] * 4]))
+    assert torch.allclose(local[:, 0], torch.tensor([0.5, -2.0]), atol=1e-6)  # R_90^T (2, 0.5)
+    assert torch.allclose(local[:, 1], torch.tensor([-2.0, -0.5]), atol=1e-6)
+    # empty pixels use the column centre: column 2 of 4 is centred at azimuth pi - 2.5 * pi / 2 = -pi / 4
+    c = math.cos(-math.pi / 4)
+    assert torch.allclose(local[:, 2], torch.tensor([c * 2.0 - c * 0.5, c * 2.0 + c * 0.5]), atol=1e-6)
+    assert torch.allclose(local.norm(dim=0), global_.norm(dim=0))
+    with pytest.raises(NetworkInputError, match="ego_motion_frame"):
+        ego_motion_features(xyz, valid, pose, "world")
+
+
+def test_global_ego_motion_option_changes_transformer_input_and_output():
+    torch.manual_seed(0)
+    batch = make_batch()
+    local = ProposedFusion(3, SWEEPS, SENSOR, channels=6).eval()
+    global_ = ProposedFusion(3, SWEEPS, SENSOR, channels=6, ego_motion_frame="global").eval()
+    global_.load_state_dict(local.state_dict())
+    inputs = {}
+    for tag, fusion in (("local", local), ("global", global_)):
+        fusion.transformer.register_forward_hook(lambda m, i, o, tag=tag: inputs.__setitem__(tag, i[0]))
+    out_local, out_global = local(batch), global_(batch)
+    assert inputs["local"].shape == (B * (SWEEPS - 1), 6 + 2, H, W)
+    assert torch.equal(inputs["local"][:, :6], inputs["global"][:, :6])  # same sweep features
+    assert not torch.allclose(inputs["local"][:, 6:], inputs["global"][:, 6:])
+    assert torch.equal(out_local[:, :6], out_global[:, :6])  # the current sweep is not transformed
+    assert not torch.allclose(out_local[:, 6:], out_global[:, 6:])
+
+
+def test_late_fusion_has_no_transformer_and_single_sweep_is_current_features():
+    late = LateFusion(3, SWEEPS, SENSOR, channels=4)
+    assert late.transformer is None and late.out_channels == 4 + 2 * 5
+    single = ProposedFusion(3, 1, SENSOR, channels=4)
+    batch = make_batch()
+    one_sweep = Batch(**{**vars(batch), "images": batch.images[:, :1], "xyz": batch.xyz[:, :1],
+                         "valid": batch.valid[:, :1], "sweep_to_current": batch.sweep_to_current[:, :1]})
+    assert single(one_sweep).shape == (B, 4, H, W) and single.out_channels == 4
+
+
+def test_early_fusion_renders_previous_point_where_the_projection_predicts():
+    batch = make_batch()
+    batch.valid[:, 1:] = False
+    batch.xyz[:, 1:] = 0.0
+    batch.images[:, 1:] = 0.0
+    point = torch.tensor([12.0, -7.0, -1.5])
+    batch.valid[1, 1, 5, 20] = True
+    batch.xyz[1, 1, 5, 20] = point
+    batch.images[1, 1, :, 5, 20] = torch.tensor([point.norm(), 0.7, 1.0])
+    pose = batch.sweep_to_current[1, 1]
+    moved = pose[:3, :3] @ point + pose[:3, 3]
+    row, col, r = project_to_pixels(moved, SENSOR.elevations(), W)
+    fusion = EarlyFusion(3, SWEEPS, SENSOR)
+    rendered = fusion.render_previous_sweeps(batch)
+    assert rendered.shape == (B, 3 * (SWEEPS - 1), H, W)
+    assert torch.allclose(rendered[1, :3, row, col], torch.stack([r, torch.tensor(0.7), torch.tensor(1.0)]))
+    assert (rendered[1, :3, row, col] != 0).all() and r != point.norm()
+    assert torch.count_nonzero(rendered) == 3
+    assert fusion(batch).shape == (B, 16, H, W)
+
+
+def test_backbone_keeps_rows_and_rejects_indivisible_width():
+    backbone = RangeUNet(5, channels=8, num_stages=3)
+    assert backbone.total_stride == 8 and backbone.out_channels == 8
+    shapes = []
+    for module in backbone.modules():
+        if isinstance(module, torch.nn.Conv2d | torch.nn.ConvTranspose2d):
+            module.register_forward_hook(lambda m, i, o: shapes.append(tuple(o.shape[-2:])))
+    out = backbone(torch.randn(2, 5, H, W))
+    assert out.shape == (2, 8, H, W)
+    assert {h for h, _ in shapes} == {H}
+    assert min(w for _, w in shapes) == W // 8
+    with pytest.raises(NetworkInputError, match="not divisible by the backbone's total column stride 8"):
+        backbone(torch.randn(2, 5, H, 60))
+    with pytest.raises(NetworkInputError, match="num_stages"):
+        RangeUNet(5, num_stages=0)
+
+
+def test_head_initial_outputs_follow_the_priors():
+    torch.manual_seed(0)
+    for head_cls in (VehicleHead, MulticlassHead):
+        head = head_cls(16, STEPS)
+        out = head(torch.randn(2, 16, H, W))
+        foreground = torch.softmax(out.logits, dim=1)[:, 1:]
+        assert torch.allclose(foreground.mean(dim=(0, 2, 3)), torch.full((len(head.classes) - 1,), 0.01), atol=3e-3)
+        assert torch.allclose(out.log_dims.mean(dim=(0, 2, 3)), torch.log(torch.tensor([4.5, 1.9])), atol=0.05)
+        assert out.log_scale.abs().mean() < 0.1 and out.displacement.abs().mean() < 0.1
+        assert torch.allclose(out.rotation[:, :, 0].mean(), torch.tensor(1.0), atol=0.05)
+    assert MulticlassHead.classes == ("background", "vehicle", "pedestrian", "bicycle")
+    with pytest.raises(NetworkInputError, match="prior_probability"):
+        MulticlassHead(16, STEPS, prior_probability=0.5)
+
+
+def test_build_network_rejects_bad_configs_and_mismatched_batches():
+    kwargs = dict(in_channels=3, num_sweeps=SWEEPS, num_time_steps=STEPS, sensor=SENSOR)
+    with pytest.raises(NetworkInputError, match=r"unknown option\(s\) \['kernels'\] for fusion 'late'"):
+        build_network({"name": "late", "kernels": 3}, SMALL_BACKBONE, {"name": "vehicle"}, **kwargs)
+    with pytest.raises(NetworkInputError, match="needs a 'name' key"):
+        build_network({"channels": 16}, SMALL_BACKBONE, {"name": "vehicle"}, **kwargs)
+    with pytest.raises(RegistryError, match="unknown fusion 'bev'"):
+        build_network({"name": "bev"}, SMALL_BACKBONE, {"name": "vehicle"}, **kwargs)
+    with pytest.raises(NetworkInputError, match="ego_motion_frame"):
+        build_network({"name": "proposed", "ego_motion_frame": "world"}, SMALL_BACKBONE, {"name": "vehicle"}, **kwargs)
+    net = build_network({"name": "early"}, SMALL_BACKBONE, {"name": "vehicle"}, **kwargs)
+    assert isinstance(net, LaserFlowNet)
+    with pytest.raises(NetworkInputError, match="built for in_channels=3"):
+        net(make_batch(channels=5))
+    with pytest.raises(NetworkInputError, match="the backbone takes"):
+        LaserFlowNet(ProposedFusion(3, SWEEPS, SENSOR), RangeUNet(5), VehicleHead(64, STEPS))
