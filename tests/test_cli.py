@@ -11,11 +11,13 @@ from conftest import TINY_RUN, run_cli
 
 
 def _one_line_error(result) -> str:
+    """The error is one line, the last of stderr (log lines such as Lightning's may come before it)."""
     assert result.returncode == 2, result.stderr
-    lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
-    assert len(lines) == 1, result.stderr
     assert "Traceback" not in result.stderr
-    return lines[0]
+    lines = [line for line in result.stderr.strip().splitlines() if line.strip()]
+    errors = [line for line in lines if "error" in line.lower()]
+    assert len(errors) == 1 and errors[0] == lines[-1], result.stderr
+    return lines[-1]
 
 
 def test_help_lists_commands(tmp_path, dataset_cache):

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import pytest
+from omegaconf import OmegaConf
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
@@ -33,9 +34,8 @@ def test_every_option_composes(group):
         base = [o for o in BASE if not o.startswith(f"+{group}=")]
         override = f"+{group}={option}" if appended else f"{group}={option}"
         cfg = _compose(base + [override])
-        from omegaconf import OmegaConf
-
-        resolved = OmegaConf.to_container(cfg, resolve=group != "data" or option != "mcap")
+        job = {k: v for k, v in cfg.items() if k != "hydra"}
+        resolved = OmegaConf.to_container(OmegaConf.create(job), resolve=not (group == "data" and option == "mcap"))
         assert resolved["fusion"]["name"] and resolved["head"]["name"] and resolved["curriculum"]["name"]
         if appended:
             assert cfg[group]["name"] == option

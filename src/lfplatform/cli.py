@@ -83,7 +83,7 @@ def normalise_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
         else:
             result.append(item)
     filled = [f"+{group}={default}" for group, default in APPENDED_GROUPS.items() if group not in seen]
-    return result + filled, filled
+    return filled + result, filled
 
 
 def _plugins_list() -> None:

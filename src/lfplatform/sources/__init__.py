@@ -1,1 +1,9 @@
-"""sources"""
+"""Data sources, registered in :data:`lfplatform.registry.SOURCE`: ``simulator`` (generated, cached as MCAP)
+and ``mcap`` (the user's logs).
+
+A source is built as ``SOURCE.get(name)(**options, sensor=sensor)`` and offers ``scenes(split) -> list[Path]``
+and ``load(path) -> Scene`` for the splits train, val and test; optionally ``num_sweeps(path) -> int`` when it
+knows a scene's length without decoding it.
+"""
+
+from lfplatform.sources import mcap, simulator  # noqa: F401  (their decorators register the sources)
