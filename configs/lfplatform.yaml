@@ -1,12 +1,14 @@
 # Primary config of the `lfplatform` command.
 # fusion, curriculum and head are deliberately NOT in this defaults list, so that `+fusion=proposed` works as
 # typed; the CLI fills in +fusion=proposed +curriculum=uncertainty +head=vehicle when they are not given.
+# _self_ comes first so that group configs (e.g. data=nuscenes setting its evaluation protocol) override the
+# values below; experiment configs come last and override everything.
 defaults:
+  - _self_
   - data: sim_small
   - model: small
   - trainer: cpu
   - logger: wandb
-  - _self_
   - experiment: null
 
 seed: 42

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from conftest import TINY_RUN, run_cli
+from lfplatform.evaluation.prediction_log import read_prediction_log
 
 
 def _one_line_error(result) -> str:
@@ -90,6 +91,8 @@ def test_fit_resume_validate_test_predict(tmp_path, dataset_cache):
     assert list((run_dir / "checkpoints").glob("best-*.ckpt"))
     metrics = json.loads((run_dir / "metrics_val.json").read_text())
     assert "AP/vehicle" in metrics and "vehicle/l2@3.0s" in metrics
+    assert (run_dir / "results_val.md").is_file() and (run_dir / "results_val.json").is_file()
+    assert "| AP" in fit.stdout or "AP (" in fit.stdout
     assert list((run_dir / "wandb").glob("offline-run-*")), "wandb offline run directory missing"
     assert torch.load(run_dir / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 4
 
@@ -105,12 +108,12 @@ def test_fit_resume_validate_test_predict(tmp_path, dataset_cache):
         assert result.returncode == 0, result.stderr[-3000:]
         assert (tmp_path / "outputs" / command / f"metrics_{stage}.json").is_file()
 
-    out = tmp_path / "preds.jsonl"
+    out = tmp_path / "preds.mcap"
     result = run_cli(["predict", *TINY_RUN, "ckpt_path=last", f"output={out}", "run_name=predict"], tmp_path,
                      dataset_cache)
     assert result.returncode == 0, result.stderr[-3000:]
-    frames = [json.loads(line) for line in out.read_text().splitlines()]
-    assert frames and {"boxes", "scores", "labels", "trajectory", "frame_id"} <= set(frames[0])
+    frames = read_prediction_log(out)
+    assert frames, "no frames in the predictions log"
 
 
 @pytest.mark.slow

@@ -35,7 +35,7 @@ def test_every_option_composes(group):
         override = f"+{group}={option}" if appended else f"{group}={option}"
         cfg = _compose(base + [override])
         job = {k: v for k, v in cfg.items() if k != "hydra"}
-        resolved = OmegaConf.to_container(OmegaConf.create(job), resolve=not (group == "data" and option == "mcap"))
+        resolved = OmegaConf.to_container(OmegaConf.create(job), resolve=not (group == "data" and option in ("mcap", "nuscenes")))
         assert resolved["fusion"]["name"] and resolved["head"]["name"] and resolved["curriculum"]["name"]
         if appended:
             assert cfg[group]["name"] == option

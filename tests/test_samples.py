@@ -170,6 +170,37 @@ def test_future_boxes_validity_and_matching():
     assert late["box_valid"].numpy().tolist() == [[True, True, False, False]] * 2
 
 
+
+def test_partially_labelled_scene_samples_and_futures_on_labelled_sweeps():
+    scene = make_scene()
+    labelled = {1, 5, 11}  # keyframes among unlabelled sweeps, not exactly periodic
+    scene.labels = [labels if i in labelled else None for i, labels in enumerate(scene.labels)]
+    b = builder(num_sweeps=2, future_steps=2, future_interval=0.5)
+    assert b.sample_indices(scene) == [1, 5, 11]
+    assert builder(num_sweeps=3).sample_indices(scene) == [5, 11]
+    assert b.indices_for(12, [i in labelled for i in range(12)]) == [1, 5, 11]
+    with pytest.raises(SampleError, match="one flag per sweep"):
+        b.indices_for(12, [True] * 3)
+
+    # steps at 0.6 and 1.1 s: the nearest labelled sweeps are 5 (0.1 s off, within a quarter interval) and 11,
+    # although the unlabelled sweep 6 is nearer to 0.6 s
+    sample = b.build(scene, 1)
+    assert sample["track_id"].tolist() == [STATIC_TRACK, MOVING_TRACK]
+    assert sample["box_valid"].numpy().all()
+    for k, track in enumerate(sample["track_id"].tolist()):
+        for t, sweep_index in enumerate([1, 5, 11]):
+            assert np.allclose(sample["boxes"][k, t].numpy(), expected_box(track, 1, 0.1 * sweep_index), atol=1e-4)
+    # from sweep 5 the second step (1.5 s) lies past the last labelled sweep
+    assert b.build(scene, 5)["box_valid"].numpy().tolist() == [[True, True, False]] * 2
+
+    with pytest.raises(SampleError, match="sweep 6 is unlabelled"):
+        b.build(scene, 6)
+    inference = builder(num_sweeps=2, future_steps=2, future_interval=0.5, labels_required=False)
+    assert inference.sample_indices(scene) == list(range(1, NUM_SWEEPS_IN_SCENE))
+    unlabelled = inference.build(scene, 6)
+    assert unlabelled["track_id"].numel() == 0 and (unlabelled["obj_index"] == -1).all()
+
+
 def test_per_pixel_targets():
     scene = make_scene()
     sample = builder().build(scene, 5)

@@ -63,7 +63,10 @@ class SceneSampleDataset(Dataset):
         load: ``load(path) -> Scene``.
         builder: makes the samples.
         num_sweeps: optional ``num_sweeps(path) -> int`` that knows a scene's length without decoding it;
-            without it every scene is decoded once here to count its sweeps.
+            without it every scene is decoded once here to find its samples.
+        labelled_sweeps: optional ``labelled_sweeps(path) -> (N,) bool`` per-sweep label flags (None for an
+            unlabelled scene) of sources that label only some sweeps, known without decoding (with
+            ``num_sweeps``); samples then sit on labelled sweeps (:meth:`SampleBuilder.indices_for`).
         augment: random augmentation per sample (training), or None.
         skip_failures: leave out samples whose scene fails to load instead of raising (training).
         cache_scenes: decoded scenes kept per process.
@@ -75,6 +78,7 @@ class SceneSampleDataset(Dataset):
         load: Callable[[Path], Scene],
         builder: SampleBuilder,
         num_sweeps: Callable[[Path], int] | None = None,
+        labelled_sweeps: Callable[[Path], Sequence[bool] | None] | None = None,
         augment: AugmentConfig | None = None,
         skip_failures: bool = False,
         cache_scenes: int = 4,
@@ -89,17 +93,19 @@ class SceneSampleDataset(Dataset):
         self._scenes: OrderedDict[int, Scene] = OrderedDict()
         self._failed: set[int] = set()
 
-        first_index = builder.num_sweeps - 1
         scene_ids, sweep_ids = [], []
         for scene_id, path in enumerate(self.paths):
             try:
-                count = num_sweeps(path) if num_sweeps is not None else len(self.load(path).sweeps)
+                if num_sweeps is None:
+                    indices = np.asarray(builder.sample_indices(self.load(path)), dtype=np.int64)
+                else:
+                    labelled = labelled_sweeps(path) if labelled_sweeps is not None else None
+                    indices = np.asarray(builder.indices_for(num_sweeps(path), labelled), dtype=np.int64)
             except McapFormatError as exc:
                 if not skip_failures:
                     raise
                 self._record_failure(scene_id, exc)
                 continue
-            indices = np.arange(first_index, count)
             scene_ids.append(np.full(len(indices), scene_id))
             sweep_ids.append(indices)
         self.scene_ids = np.concatenate(scene_ids).astype(np.int64) if scene_ids else np.zeros(0, np.int64)
@@ -221,8 +227,9 @@ class LaserFlowDataModule(L.LightningDataModule):
     def from_config(cls, data_cfg: Mapping[str, Any]) -> "LaserFlowDataModule":
         """Build from a data config (configs/data/*.yaml): sensor, num_sweeps, future_steps, future_interval,
         map_channels, min_points, batch_size, num_workers, augment, source, and optionally cache_scenes and
-        cache_sweeps."""
-        cfg = dict(data_cfg)
+        cache_sweeps. ``root`` and ``version`` may stand at the top of a data config as the user-facing spelling
+        of where the data lives (``data.root=...``); the config interpolates them into ``source``."""
+        cfg = {k: v for k, v in data_cfg.items() if k not in ("root", "version")}
         required = {"sensor", "source"}
         optional = {"num_sweeps", "future_steps", "future_interval", "map_channels", "min_points", "batch_size",
                     "num_workers", "augment", "cache_scenes", "cache_sweeps"}
@@ -281,6 +288,7 @@ class LaserFlowDataModule(L.LightningDataModule):
                 source.load,
                 self.builder,
                 num_sweeps=getattr(source, "num_sweeps", None),
+                labelled_sweeps=getattr(source, "labelled_sweeps", None),
                 augment=self.augment if train else None,
                 skip_failures=train,
                 cache_scenes=self.cache_scenes,

@@ -7,6 +7,10 @@ translation column is the paper's ego-motion Delta_s). Targets:
 - objects: the labels of the current sweep with at least ``min_points`` points, followed by track id through
   the future steps t = 1..T at ``t * future_interval`` seconds (the sweep whose timestamp is nearest, if it is
   within half a sweep duration), all in the current sensor frame;
+- partially labelled scenes (``scene.labels[i] is None`` for unlabelled sweeps, e.g. nuScenes keyframes at
+  2 Hz among 20 Hz sweeps): samples sit on labelled sweeps only, and each future step takes the nearest
+  *labelled* sweep if it is within :data:`PARTIAL_LABEL_TOLERANCE` of the step's future interval (and never
+  less than half a sweep duration) of the step's time;
 - per pixel of the current sweep: the global class id and the object index of the point it holds.
 
 Pixels on an object that is not among the sample's objects (fewer than ``min_points`` points, or a track id
@@ -29,8 +33,21 @@ from lfplatform.data.structures import BoxLabels, Scene
 from lfplatform.geometry.se3 import relative_pose
 
 
+# Future lookups in partially labelled scenes accept a labelled sweep this fraction of ``future_interval`` away
+# from the step's time: keyframes are not exactly periodic (nuScenes: 0.5 s +- a sweep), and a quarter interval
+# still never confuses two neighbouring steps.
+PARTIAL_LABEL_TOLERANCE = 0.25
+
+
 class SampleError(ValueError):
     """A scene cannot give the requested sample (index, labels or per-point fields are wrong)."""
+
+
+def labelled_mask(scene: Scene) -> np.ndarray | None:
+    """(N,) bool: which sweeps carry labels; None for an unlabelled scene (``scene.labels is None``)."""
+    if scene.labels is None:
+        return None
+    return np.array([labels is not None for labels in scene.labels], dtype=bool)
 
 
 class SampleBuilder:
@@ -44,7 +61,8 @@ class SampleBuilder:
         map_channels: add the ``height_above_ground`` and ``on_road`` input channels (the scene's sweeps must
             carry these per-point fields).
         min_points: objects with fewer points in the current sweep are not targets.
-        labels_required: refuse unlabelled scenes; with False they give samples without objects (inference).
+        labels_required: refuse unlabelled scenes and sweeps; with False they give samples without objects
+            (inference), and every sweep of a partially labelled scene is a sample.
         cache_sweeps: how many per-sweep range images to keep (LRU, un-augmented samples only); 0 disables.
     """
 
@@ -93,8 +111,23 @@ class SampleBuilder:
         return state
 
     def sample_indices(self, scene: Scene) -> list[int]:
-        """Current-sweep indices with ``num_sweeps - 1`` previous sweeps (futures may be missing)."""
-        return list(range(self.num_sweeps - 1, len(scene.sweeps)))
+        """Current-sweep indices with ``num_sweeps - 1`` previous sweeps (futures may be missing); with
+        ``labels_required`` only labelled sweeps of a partially labelled scene."""
+        return self.indices_for(len(scene.sweeps), labelled_mask(scene))
+
+    def indices_for(self, num_sweeps_in_scene: int, labelled: Sequence[bool] | np.ndarray | None) -> list[int]:
+        """:meth:`sample_indices` from a scene's length and its (N,) labelled-sweep mask (None: unlabelled
+        scene), for sources that know both without decoding the sweeps."""
+        indices = np.arange(self.num_sweeps - 1, num_sweeps_in_scene)
+        if labelled is not None and self.labels_required:
+            mask = np.asarray(labelled, dtype=bool)
+            if mask.shape != (num_sweeps_in_scene,):
+                raise SampleError(
+                    f"labelled-sweep mask has shape {mask.shape} for a scene of {num_sweeps_in_scene} sweeps; "
+                    "give one flag per sweep"
+                )
+            indices = indices[mask[indices]]
+        return indices.tolist()
 
     # ----------------------------------------------------------------------------------------------- images
     def _sweep_image(self, scene: Scene, sweep_index: int, augmentation: Similarity | None) -> tuple[torch.Tensor, ...]:
@@ -125,11 +158,16 @@ class SampleBuilder:
 
     # ----------------------------------------------------------------------------------------------- targets
     def _future_sweeps(self, scene: Scene, index: int) -> tuple[np.ndarray, np.ndarray]:
-        """Sweep index (T+1,) nearest to each step's time and whether it is within half a sweep duration."""
+        """Labelled sweep index (T+1,) nearest to each step's time and whether it is within the tolerance
+        (half a sweep duration; in partially labelled scenes a quarter of ``future_interval``, at least that)."""
         timestamps = np.array([sweep.timestamp for sweep in scene.sweeps], dtype=np.float64)
+        candidates = np.nonzero(labelled_mask(scene))[0]
+        tolerance = 0.5 * self.sensor.sweep_duration
+        if len(candidates) < len(scene.sweeps):
+            tolerance = max(tolerance, PARTIAL_LABEL_TOLERANCE * self.future_interval)
         targets = timestamps[index] + self.future_interval * np.arange(self.time_steps)
-        nearest = np.abs(timestamps[None, :] - targets[:, None]).argmin(axis=1)
-        found = np.abs(timestamps[nearest] - targets) <= 0.5 * self.sensor.sweep_duration + 1e-9
+        nearest = candidates[np.abs(timestamps[candidates][None, :] - targets[:, None]).argmin(axis=1)]
+        found = np.abs(timestamps[nearest] - targets) <= tolerance + 1e-9
         nearest[0], found[0] = index, True
         return nearest, found
 
@@ -154,6 +192,11 @@ class SampleBuilder:
 
     def _check_labels(self, scene: Scene, sweep_index: int) -> BoxLabels:
         labels = scene.labels[sweep_index]
+        if labels is None:
+            raise SampleError(
+                f"scene '{scene.name}' sweep {sweep_index} is unlabelled; training and evaluation samples sit on "
+                "labelled sweeps (use SampleBuilder.sample_indices)"
+            )
         n = len(scene.sweeps[sweep_index])
         if labels.point_track.shape[0] != n:
             raise SampleError(
@@ -169,7 +212,7 @@ class SampleBuilder:
         images (S, C, H, W) float32, xyz (S, H, W, 3) float32, valid (S, H, W) bool, point_index (S, H, W)
         int64, sweep_to_current (S, 4, 4) float32, cls (H, W) int64, obj_index (H, W) int64,
         boxes (K, T+1, 5) float32 x, y, l, w, yaw, box_valid (K, T+1) bool, box_class (K,) int64,
-        track_id (K,) int64, frame_id str.
+        track_id (K,) int64, frame_id str, timestamp float (seconds, start of the current sweep).
 
         Args:
             augmentation: a similarity applied to every sweep, pose and label of the sample
@@ -197,7 +240,7 @@ class SampleBuilder:
         sweep_to_current = torch.from_numpy(np.stack([to_current(i) for i in sweep_indices])).to(torch.float32)
 
         height, width = self.sensor.height, self.sensor.width
-        if scene.labels is None:
+        if scene.labels is None or (scene.labels[index] is None and not self.labels_required):
             track_id = np.zeros(0, dtype=np.int64)
             box_class = np.zeros(0, dtype=np.int64)
             boxes = np.zeros((0, self.time_steps, 5), dtype=np.float32)
@@ -245,6 +288,7 @@ class SampleBuilder:
             "box_class": torch.from_numpy(box_class),
             "track_id": torch.from_numpy(track_id),
             "frame_id": f"{scene.name}:{index}",
+            "timestamp": float(scene.sweeps[index].timestamp),
         }
 
     def collate(self, samples: Sequence[dict[str, Any]]) -> Batch:
@@ -272,6 +316,7 @@ class SampleBuilder:
             box_valid=box_valid,
             box_class=box_class,
             frame_id=[s["frame_id"] for s in samples],
+            timestamps=[s["timestamp"] for s in samples],
             channel_names=self.channel_names,
         )
 

@@ -84,14 +84,16 @@ class Scene:
         name: unique name of the scene (file stem, scene token, ...).
         sensor: the SensorSpec of the LiDAR.
         sweeps: sweeps in time order.
-        labels: one BoxLabels per sweep, or None for an unlabelled log.
+        labels: one entry per sweep, or None for an unlabelled log. An entry is the sweep's BoxLabels, or None
+            for an unlabelled sweep of a partially labelled log (nuScenes labels its 2 Hz keyframes only);
+            samples then sit on labelled sweeps and futures come from labelled sweeps.
         metadata: free-form provenance (generator config, source file, ...).
     """
 
     name: str
     sensor: Any  # lfplatform.data.sensor.SensorSpec (kept untyped here to avoid an import cycle)
     sweeps: list[Sweep]
-    labels: list[BoxLabels] | None = None
+    labels: list[BoxLabels | None] | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
 
     def __len__(self) -> int:

@@ -6,4 +6,4 @@ and ``load(path) -> Scene`` for the splits train, val and test; optionally ``num
 knows a scene's length without decoding it.
 """
 
-from lfplatform.sources import mcap, simulator  # noqa: F401  (their decorators register the sources)
+from lfplatform.sources import mcap, nuscenes, simulator  # noqa: F401  (their decorators register the sources)

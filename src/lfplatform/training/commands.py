@@ -176,23 +176,20 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
         raise ConfigValueError(f"invalid trainer config: {err}".replace("\n", " ")) from err
 
 
-def _print_results(title: str, metrics: dict[str, float], run_dir: Path) -> None:
-    from rich.console import Console
-    from rich.table import Table
+def report_results(cfg: DictConfig, trainer: L.Trainer, module, stage: str, run_dir: Path) -> None:
+    """Save every metric (metrics_<stage>.json), the paper-style table (results_<stage>.md / .json), log the
+    table to the dashboard and print it with the run directory."""
+    from lfplatform.evaluation.tables import log_results_table, results_markdown, write_results
 
-    table = Table(title=title)
-    table.add_column("metric")
-    table.add_column("value", justify="right")
-    for name, value in sorted(metrics.items()):
-        table.add_row(name, f"{value:.4f}")
-    console = Console()
-    console.print(table)
-    console.print(f"run directory: {run_dir.resolve()}")
-
-
-def _save_metrics(run_dir: Path, stage: str, metrics: dict[str, float]) -> None:
-    path = run_dir / f"metrics_{stage}.json"
-    path.write_text(json.dumps(metrics, indent=2, sort_keys=True, allow_nan=True))
+    classes = module.classes[1:]
+    times = tuple(float(t) for t in cfg.evaluation.forecast_times)
+    iou = {name: float(cfg.evaluation.ap_iou.get(name, 0.5)) for name in classes}
+    metrics = module.last_metrics
+    (run_dir / f"metrics_{stage}.json").write_text(json.dumps(metrics, indent=2, sort_keys=True, allow_nan=True))
+    write_results(run_dir, stage, metrics, classes, times, iou_thresholds=iou)
+    log_results_table(trainer.loggers, stage, metrics, classes, times, step=trainer.global_step, iou_thresholds=iou)
+    print(results_markdown(metrics, classes, times, stage=stage, iou_thresholds=iou), flush=True)
+    print(f"run directory: {run_dir.resolve()}", flush=True)
 
 
 def run(command: str, cfg: DictConfig) -> None:
@@ -229,20 +226,27 @@ def run(command: str, cfg: DictConfig) -> None:
     else:
         raise ConfigValueError(f"unknown command '{command}'")
     if trainer.is_global_zero:
-        _save_metrics(run_dir, stage, module.last_metrics)
-        _print_results(f"{command}: {stage} metrics", module.last_metrics, run_dir)
+        report_results(cfg, trainer, module, stage, run_dir)
 
 
 def predict(cfg, trainer, module, datamodule, checkpoint, run_dir: Path) -> None:
-    from lfplatform.training.predictions import write_predictions
+    """Detections and forecasts of every frame of ``input`` (a split name or an .mcap log) as an MCAP log:
+    foxglove.SceneUpdate markers and machine-readable objects, at the input point clouds' timestamps."""
+    from lfplatform.evaluation.prediction_log import write_prediction_log
 
     if checkpoint is None:
         raise ConfigValueError("predict needs a checkpoint: ckpt_path=PATH or ckpt_path=last")
     datamodule.predict_split = str(cfg.input)
-    frames = trainer.predict(module, datamodule=datamodule, ckpt_path=str(checkpoint))
-    output = Path(cfg.output) if cfg.output else run_dir / "predictions.jsonl"
+    batches = trainer.predict(module, datamodule=datamodule, ckpt_path=str(checkpoint))
+    frames = [frame for batch in batches for frame in batch]
+    output = Path(cfg.output) if cfg.output else run_dir / "predictions.mcap"
+    if output.suffix != ".mcap":
+        raise ConfigValueError(f"output={output}: predictions are written as MCAP; name the file *.mcap")
+    timestamps = {f["frame_id"]: f.pop("timestamp") for f in frames}
     if trainer.is_global_zero:
-        count = write_predictions([f for batch in frames for f in batch], output)
+        count = write_prediction_log(
+            output, frames, class_names=module.classes, time_step=module.future_interval, frame_timestamps=timestamps
+        )
         print(f"wrote {count} frames of predictions to {output.resolve()}")
 
 

@@ -16,6 +16,7 @@ import torch
 from lfplatform.data.batch import Batch
 from lfplatform.data.structures import CLASS_NAMES
 from lfplatform.decode.postprocess import detect_objects
+from lfplatform.evaluation.figures import log_calibration_figure, log_validation_figures
 from lfplatform.losses import LaserFlowLoss
 from lfplatform.metrics import BEVAveragePrecision, ForecastL2AtRecall, RegionOfInterest, TrajectoryCalibration
 from lfplatform.model.network import LaserFlowNet
@@ -23,9 +24,9 @@ from lfplatform.training.optim import build_optimizer, lr_factor
 
 log = logging.getLogger(__name__)
 
-# Hooks through which dashboards receive figures during validation: called as hook(module, batch, head_output,
-# detections, targets) on the first `evaluation.log_images` validation batches of each epoch.
-ValidationFigureHook = Callable[["LaserFlowModule", Batch, Any, list[dict], list[dict]], None]
+# Hooks through which dashboards receive figures during evaluation: called as hook(module, batch, head_output,
+# detections, targets, stage=stage) on the first `evaluation.log_images` batches of each validation/test epoch.
+ValidationFigureHook = Callable[..., None]
 
 
 class LaserFlowModule(L.LightningModule):
@@ -68,8 +69,9 @@ class LaserFlowModule(L.LightningModule):
         lookup = [self.classes.index(name) if name in self.classes else 0 for name in CLASS_NAMES]
         self.register_buffer("class_lookup", torch.tensor(lookup, dtype=torch.long), persistent=False)
         self.skipped_steps = 0
-        self.figure_hooks: list[ValidationFigureHook] = []
+        self.figure_hooks: list[ValidationFigureHook] = [log_validation_figures]
         self.last_metrics: dict[str, float] = {}
+        self.last_calibration: dict[str, Any] = {}
         self._build_metrics()
 
     # ------------------------------------------------------------------ metrics
@@ -156,7 +158,7 @@ class LaserFlowModule(L.LightningModule):
         self.calibration_metric.update(detections, targets)
         if batch_idx < int(self.evaluation_cfg.get("log_images", 0)):
             for hook in self.figure_hooks:
-                hook(self, batch, out, detections, targets)
+                hook(self, batch, out, detections, targets, stage=stage)
 
     def detect(self, out, batch: Batch) -> list[dict[str, torch.Tensor]]:
         """Objects per frame (see lfplatform.decode.postprocess.detect_objects), with frame ids."""
@@ -166,7 +168,10 @@ class LaserFlowModule(L.LightningModule):
         return detections
 
     def predict_step(self, batch: Batch, batch_idx: int) -> list[dict[str, torch.Tensor]]:
-        return self.detect(self.network(batch), batch)
+        detections = self.detect(self.network(batch), batch)
+        for b, frame in enumerate(detections):
+            frame["timestamp"] = batch.timestamps[b] if batch.timestamps else None
+        return detections
 
     def on_validation_epoch_end(self) -> None:
         self._log_metrics("val")
@@ -183,6 +188,8 @@ class LaserFlowModule(L.LightningModule):
         calibration = self.calibration_metric.compute()
         results["calibration/miscalibration"] = float(calibration["miscalibration"])
         self.last_calibration = {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in calibration.items()}
+        if int(self.evaluation_cfg.get("log_images", 0)) > 0:
+            log_calibration_figure(self, self.last_calibration, stage=stage)
         for metric in (self.ap_metric, self.forecast_metric, self.calibration_metric):
             metric.reset()
         self.last_metrics = results
