@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml setup.py plugins/lfplatform-gated-fusion/pyproject.toml
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	# torch first, pinned: a bare `torch` requirement would pull a multi-GB CUDA build.
 	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install --quiet torch==2.13.0
-	$(BIN)/python -m pip install --quiet -e ".[test]"
+	$(BIN)/python -m pip install --quiet -e ".[test,nuscenes]"
 	$(BIN)/python -m pip install --quiet -e plugins/lfplatform-gated-fusion
 	touch $(STAMP)
 

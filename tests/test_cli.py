@@ -24,9 +24,8 @@ def _one_line_error(result) -> str:
 def test_help_lists_commands(tmp_path, dataset_cache):
     result = run_cli(["--help"], tmp_path, dataset_cache)
     assert result.returncode == 0
-    for command in ("fit", "validate", "test", "predict", "data generate", "plugins list"):
+    for command in ("fit", "validate", "test", "predict", "data generate", "plugins list", "bench"):
         assert command in result.stdout
-    assert "bench" not in result.stdout
 
 
 def test_fit_help_shows_groups(tmp_path, dataset_cache):

@@ -1,11 +1,12 @@
-# Lightning Trainer arguments (passed through as keyword arguments).
+# Lightning Trainer arguments (passed through as keyword arguments). Sized so that bare `lfplatform fit`
+# (data generation included) finishes within 15 minutes on 2 CPU cores.
 accelerator: cpu
 devices: 1
-max_steps: 400
+max_steps: 300
 max_epochs: -1
-val_check_interval: 200
+val_check_interval: 300      # in optimiser steps (check_val_every_n_epoch: null); the last step is validated
 check_val_every_n_epoch: null
-limit_val_batches: 1.0
+limit_val_batches: 25
 num_sanity_val_steps: 0
 precision: 32-true
 gradient_clip_val: 10.0

@@ -6,3 +6,4 @@ devices: 1
 precision: bf16-mixed
 max_steps: 100000
 val_check_interval: 5000
+limit_val_batches: 1.0

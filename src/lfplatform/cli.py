@@ -1,5 +1,5 @@
-"""The ``lfplatform`` command: ``fit | validate | test | predict`` (Hydra apps), ``data generate`` and
-``plugins list``.
+"""The ``lfplatform`` command: ``fit | validate | test | predict`` and ``data generate`` (Hydra apps),
+``plugins list`` and ``bench``.
 
 The subcommand is kept in the environment variable ``LFPLATFORM_COMMAND`` and removed from ``sys.argv``
 before Hydra parses it: Lightning's DDP launcher re-executes ``sys.argv`` for ranks > 0, and those
@@ -16,7 +16,7 @@ from pathlib import Path
 
 COMMAND_ENV = "LFPLATFORM_COMMAND"
 HYDRA_COMMANDS = ("fit", "validate", "test", "predict", "data")
-COMMANDS = HYDRA_COMMANDS + ("plugins",)
+COMMANDS = HYDRA_COMMANDS + ("plugins", "bench")
 # Config groups that are not in the primary defaults list (so that ``+fusion=...`` works as typed) and the
 # choice filled in when the user gives none.
 APPENDED_GROUPS = {"fusion": "proposed", "curriculum": "uncertainty", "head": "vehicle"}
@@ -31,6 +31,8 @@ commands:
   predict        run a checkpoint over a split and write its detections and forecasts
   data generate  write a dataset: lfplatform data generate data=<preset> out=DIR
   plugins list   list the registered fusion, curriculum, head and source parts and where they come from
+  bench          measure latency per stage, streaming vs full, throughput, FLOP/s, RV vs BEV range scaling
+                 (`lfplatform bench --help` for its options)
 
 Overrides use Hydra syntax, e.g. `lfplatform fit +fusion=early trainer.max_steps=100`; `-m` runs sweeps.
 `lfplatform fit --help` shows the config groups; `--cfg job` prints the composed config.
@@ -146,6 +148,10 @@ def main(argv: list[str] | None = None) -> None:
             sys.exit(2)
         _plugins_list()
         return
+    if command == "bench":
+        from lfplatform.bench.run import main as bench_main
+
+        sys.exit(bench_main(args))
     if command == "data":
         if args[:1] != ["generate"]:
             print("lfplatform data: error: use `lfplatform data generate data=<preset> out=DIR`", file=sys.stderr)

@@ -24,7 +24,6 @@ class Batch:
         box_valid: (B, K, T+1) bool the object exists (is labelled) at step t.
         box_class: (B, K) int64 global class id, 0 for padding.
         frame_id: B strings naming scene and sweep.
-        timestamps: B start times (seconds) of the current sweeps, to align outputs with the input log.
         channel_names: names of the C input channels.
     """
 
@@ -38,7 +37,6 @@ class Batch:
     box_valid: torch.Tensor
     box_class: torch.Tensor
     frame_id: list[str] = field(default_factory=list)
-    timestamps: list[float] = field(default_factory=list)
     channel_names: tuple[str, ...] = ("range", "intensity", "valid")
 
     @property

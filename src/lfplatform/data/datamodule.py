@@ -15,7 +15,7 @@ import functools
 import logging
 from collections import OrderedDict
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import lightning as L
 import numpy as np
@@ -295,19 +295,30 @@ class LaserFlowDataModule(L.LightningDataModule):
             )
         return self.datasets[split]
 
-    def _predict_dataset(self) -> SceneSampleDataset:
-        builder = SampleBuilder(self._sensor, labels_required=False, **self.builder_options)
+    def predict_builder(self) -> SampleBuilder:
+        """The sample builder of ``predict``: as for evaluation, but unlabelled logs are accepted."""
+        return SampleBuilder(self._sensor, labels_required=False, **self.builder_options)
+
+    def _predict_inputs(self) -> tuple[list, Any]:
+        """(scene paths, loader) of ``predict_split``: a split of the source, or one MCAP file."""
         if self.predict_split in SPLITS:
-            paths, load = self.source.scenes(self.predict_split), self.source.load
-        else:
-            path = Path(self.predict_split).expanduser()
-            if not path.is_file():
-                raise DataConfigError(
-                    f"predict input '{self.predict_split}' is neither a split ({', '.join(SPLITS)}) nor an MCAP file"
-                )
-            paths = [path]
-            load = functools.partial(read_scene, topics=getattr(self.source, "topics", None), sensor=self._sensor)
-        return SceneSampleDataset(paths, load, builder, cache_scenes=self.cache_scenes)
+            return self.source.scenes(self.predict_split), self.source.load
+        path = Path(self.predict_split).expanduser()
+        if not path.is_file():
+            raise DataConfigError(
+                f"predict input '{self.predict_split}' is neither a split ({', '.join(SPLITS)}) nor an MCAP file"
+            )
+        return [path], functools.partial(read_scene, topics=getattr(self.source, "topics", None), sensor=self._sensor)
+
+    def predict_scenes(self) -> Iterator[Scene]:
+        """The scenes of ``predict_split`` in order, loaded one at a time (for sequential, streaming predict)."""
+        paths, load = self._predict_inputs()
+        for path in paths:
+            yield load(path)
+
+    def _predict_dataset(self) -> SceneSampleDataset:
+        paths, load = self._predict_inputs()
+        return SceneSampleDataset(paths, load, self.predict_builder(), cache_scenes=self.cache_scenes)
 
     def setup(self, stage: str | None = None) -> None:
         if stage == "predict":

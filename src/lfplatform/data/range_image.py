@@ -2,7 +2,7 @@
 
 Rows come from the ring index when the sensor reports one (row = H - 1 - ring, since ring 0 is the lowest
 beam and row 0 the highest), otherwise from the nearest beam elevation; points above the highest or below
-the lowest beam go to the outermost row (see :func:`lfplatform.geometry.projection.project_to_pixels`).
+the lowest beam go to the outermost row (see :func:`lfplatform.geometry.projection.elevation_to_row`).
 Columns come from azimuth. When several points fall on one pixel the nearest one is kept.
 """
 

@@ -212,7 +212,7 @@ class SampleBuilder:
         images (S, C, H, W) float32, xyz (S, H, W, 3) float32, valid (S, H, W) bool, point_index (S, H, W)
         int64, sweep_to_current (S, 4, 4) float32, cls (H, W) int64, obj_index (H, W) int64,
         boxes (K, T+1, 5) float32 x, y, l, w, yaw, box_valid (K, T+1) bool, box_class (K,) int64,
-        track_id (K,) int64, frame_id str, timestamp float (seconds, start of the current sweep).
+        track_id (K,) int64, frame_id str.
 
         Args:
             augmentation: a similarity applied to every sweep, pose and label of the sample
@@ -288,7 +288,6 @@ class SampleBuilder:
             "box_class": torch.from_numpy(box_class),
             "track_id": torch.from_numpy(track_id),
             "frame_id": f"{scene.name}:{index}",
-            "timestamp": float(scene.sweeps[index].timestamp),
         }
 
     def collate(self, samples: Sequence[dict[str, Any]]) -> Batch:
@@ -316,7 +315,6 @@ class SampleBuilder:
             box_valid=box_valid,
             box_class=box_class,
             frame_id=[s["frame_id"] for s in samples],
-            timestamps=[s["timestamp"] for s in samples],
             channel_names=self.channel_names,
         )
 

@@ -1,1 +1,5 @@
-"""Geometry: SE(3) transforms, spherical projection onto range images, rotated BEV boxes."""
+"""Geometry: SE(3) transforms, spherical projection onto range images, rotated BEV boxes and their IoU."""
+
+from lfplatform.geometry.iou import bev_iou, bev_iou_aligned
+
+__all__ = ["bev_iou", "bev_iou_aligned"]

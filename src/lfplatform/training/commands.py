@@ -212,7 +212,8 @@ def run(command: str, cfg: DictConfig) -> None:
         if checkpoint is not None:
             log.info("resuming from %s", checkpoint)
         trainer.fit(module, datamodule=datamodule, ckpt_path=str(checkpoint) if checkpoint else None)
-        trainer.validate(module, datamodule=datamodule, verbose=False)
+        if module.last_metrics_step != trainer.global_step:  # no validation ran at the final step
+            trainer.validate(module, datamodule=datamodule, verbose=False)
         print(f"rank {trainer.global_rank}: training finished at global step {trainer.global_step}", flush=True)
         stage = "val"
     elif command in ("validate", "test"):
@@ -230,24 +231,33 @@ def run(command: str, cfg: DictConfig) -> None:
 
 
 def predict(cfg, trainer, module, datamodule, checkpoint, run_dir: Path) -> None:
-    """Detections and forecasts of every frame of ``input`` (a split name or an .mcap log) as an MCAP log:
-    foxglove.SceneUpdate markers and machine-readable objects, at the input point clouds' timestamps."""
+    """Detections and forecasts of every frame of ``input`` (a split name or an .mcap log), run sweep by sweep
+    with the streaming predictor (each sweep's features are computed once), written as an MCAP log:
+    foxglove.SceneUpdate markers and machine-readable objects at the input point clouds' timestamps."""
     from lfplatform.evaluation.prediction_log import write_prediction_log
+    from lfplatform.inference.streaming import predict_sequence
 
     if checkpoint is None:
         raise ConfigValueError("predict needs a checkpoint: ckpt_path=PATH or ckpt_path=last")
-    datamodule.predict_split = str(cfg.input)
-    batches = trainer.predict(module, datamodule=datamodule, ckpt_path=str(checkpoint))
-    frames = [frame for batch in batches for frame in batch]
     output = Path(cfg.output) if cfg.output else run_dir / "predictions.mcap"
     if output.suffix != ".mcap":
         raise ConfigValueError(f"output={output}: predictions are written as MCAP; name the file *.mcap")
-    timestamps = {f["frame_id"]: f.pop("timestamp") for f in frames}
-    if trainer.is_global_zero:
-        count = write_prediction_log(
-            output, frames, class_names=module.classes, time_step=module.future_interval, frame_timestamps=timestamps
-        )
-        print(f"wrote {count} frames of predictions to {output.resolve()}")
+    module.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"])
+    use_cuda = cfg.trainer.accelerator in ("gpu", "cuda", "auto") and torch.cuda.is_available()
+    network = module.network.to("cuda" if use_cuda else "cpu").eval()
+    datamodule.predict_split = str(cfg.input)
+    builder = datamodule.predict_builder()
+    frames, timestamps = [], {}
+    with torch.no_grad():
+        for scene in datamodule.predict_scenes():
+            for frame in predict_sequence(network, scene, builder, module.postprocess_cfg):
+                sweep_index = int(frame["frame_id"].rsplit(":", 1)[1])
+                timestamps[frame["frame_id"]] = float(scene.sweeps[sweep_index].timestamp)
+                frames.append(frame)
+    count = write_prediction_log(
+        output, frames, class_names=module.classes, time_step=module.future_interval, frame_timestamps=timestamps
+    )
+    print(f"wrote {count} frames of predictions to {output.resolve()}", flush=True)
 
 
 def generate_data(cfg: DictConfig) -> None:

@@ -72,6 +72,7 @@ class LaserFlowModule(L.LightningModule):
         self.figure_hooks: list[ValidationFigureHook] = [log_validation_figures]
         self.last_metrics: dict[str, float] = {}
         self.last_calibration: dict[str, Any] = {}
+        self.last_metrics_step = -1
         self._build_metrics()
 
     # ------------------------------------------------------------------ metrics
@@ -168,10 +169,7 @@ class LaserFlowModule(L.LightningModule):
         return detections
 
     def predict_step(self, batch: Batch, batch_idx: int) -> list[dict[str, torch.Tensor]]:
-        detections = self.detect(self.network(batch), batch)
-        for b, frame in enumerate(detections):
-            frame["timestamp"] = batch.timestamps[b] if batch.timestamps else None
-        return detections
+        return self.detect(self.network(batch), batch)
 
     def on_validation_epoch_end(self) -> None:
         self._log_metrics("val")
@@ -193,6 +191,7 @@ class LaserFlowModule(L.LightningModule):
         for metric in (self.ap_metric, self.forecast_metric, self.calibration_metric):
             metric.reset()
         self.last_metrics = results
+        self.last_metrics_step = self.global_step
         finite = {f"{stage}/{k}": v for k, v in results.items() if v == v}  # NaN: class absent from this split
         if finite:
             self.log_dict(finite, sync_dist=False)
