@@ -53,7 +53,9 @@ def test_fifty_steps_lower_the_loss(curriculum, dataset_cache):
     L.seed_everything(0)
     datamodule, module = _build(curriculum, dataset_cache)
     recorder = _LossRecorder()
-    trainer = L.Trainer(max_steps=50, limit_val_batches=0, logger=False, enable_checkpointing=False,
+    # The same 4 batches every epoch: 50 steps must fit them, whatever the curriculum does to the targets.
+    trainer = L.Trainer(max_steps=50, limit_train_batches=4, limit_val_batches=0, logger=False,
+                        enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False,
                         callbacks=[recorder, AlphaAnnealing()], gradient_clip_val=10.0)
     trainer.fit(module, datamodule=datamodule)

@@ -18,7 +18,7 @@ loss:
   gamma: 2.0
   uncertainty: true    # false: the paper's "No Uncertainty" row (mean only, L1 on the corners)
 postprocess:
-  score_threshold: 0.3
+  score_threshold: 0.1
   bandwidth: 1.0
   nms_iou: 0.3
   max_objects: 200

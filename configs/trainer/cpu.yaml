@@ -2,9 +2,9 @@
 # (data generation included) finishes within 15 minutes on 2 CPU cores.
 accelerator: cpu
 devices: 1
-max_steps: 300
+max_steps: 450
 max_epochs: -1
-val_check_interval: 300      # in optimiser steps (check_val_every_n_epoch: null); the last step is validated
+val_check_interval: 450      # in optimiser steps (check_val_every_n_epoch: null); the last step is validated
 check_val_every_n_epoch: null
 limit_val_batches: 25
 num_sanity_val_steps: 0
