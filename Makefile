@@ -21,7 +21,7 @@ fit: $(STAMP)
 	$(BIN)/lfplatform fit +fusion=proposed +curriculum=uncertainty
 
 test: $(STAMP)
-	WANDB_MODE=disabled $(BIN)/python -m pytest -q
+	WANDB_MODE=disabled $(BIN)/python -m pytest -q --durations=15
 
 clean:
 	rm -rf $(VENV) outputs

@@ -5,6 +5,7 @@ from __future__ import annotations
 import lightning as L
 import pytest
 import torch
+from torch.utils.data import DataLoader
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
@@ -20,10 +21,12 @@ SMALL_PRESET = [
     "data.source.sim.num_sweeps=40",
     "data.source.workers=1",
     "data.num_workers=0",
-    "data.batch_size=2",
+    "data.batch_size=1",
     "model.backbone.channels=16",
     "model.backbone.num_stages=2",
     "model.scheduler.warmup_steps=5",
+    "model.scheduler.decay=constant",
+    "model.optimizer.lr=5e-3",
 ]
 
 
@@ -39,29 +42,36 @@ def _build(curriculum: str, cache):
     return datamodule, commands.build_module(cfg, datamodule)
 
 
-class _LossRecorder(L.Callback):
-    def __init__(self) -> None:
-        self.losses: list[float] = []
-
-    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
-        self.losses.append(float(outputs["loss"]))
+def _mean_loss(module, batches) -> float:
+    """Total loss over ``batches`` with the curriculum as it stands (batch-norm statistics of each batch)."""
+    module.train()
+    with torch.no_grad():
+        return sum(float(module._losses(b)[1]["total"]) for b in batches) / len(batches)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("curriculum", ["none", "weight", "uncertainty"])
 def test_fifty_steps_lower_the_loss(curriculum, dataset_cache):
+    """The curricula change the targets while they anneal, so the loss before and after training is compared
+    under one objective: the curriculum's state at the end of training."""
     L.seed_everything(0)
     datamodule, module = _build(curriculum, dataset_cache)
-    recorder = _LossRecorder()
-    # The same 4 batches every epoch: 50 steps must fit them, whatever the curriculum does to the targets.
-    trainer = L.Trainer(max_steps=50, limit_train_batches=4, limit_val_batches=0, logger=False,
-                        enable_checkpointing=False,
-                        enable_progress_bar=False, enable_model_summary=False,
-                        callbacks=[recorder, AlphaAnnealing()], gradient_clip_val=10.0)
-    trainer.fit(module, datamodule=datamodule)
-    assert len(recorder.losses) == 50
-    first, last = sum(recorder.losses[:5]) / 5, sum(recorder.losses[-5:]) / 5
-    assert last <= 0.7 * first, (curriculum, first, last)
+    datamodule.setup("fit")
+    loader = datamodule.train_dataloader()
+    batches = [batch for _, batch in zip(range(2), loader)]
+    initial = {k: v.clone() for k, v in module.state_dict().items()}
+    # The same 2 samples every epoch: 50 steps must fit them.
+    trainer = L.Trainer(max_steps=50, limit_train_batches=2, limit_val_batches=0, logger=False,
+                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                        callbacks=[AlphaAnnealing()], gradient_clip_val=10.0)
+    trainer.fit(module, train_dataloaders=DataLoader(batches, batch_size=None, collate_fn=lambda batch: batch))
+    assert trainer.global_step == 50
+    after = _mean_loss(module, batches)
+    trained = {k: v.clone() for k, v in module.state_dict().items()}
+    module.load_state_dict(initial)
+    before = _mean_loss(module, batches)
+    module.load_state_dict(trained)
+    assert after <= 0.7 * before, (curriculum, module.curriculum.alpha, before, after)
 
 
 def test_nonfinite_loss_step_is_skipped_and_counted(dataset_cache):
@@ -72,9 +82,8 @@ def test_nonfinite_loss_step_is_skipped_and_counted(dataset_cache):
 
     class _Trainer:  # the attributes training_step reads, without a fit loop
         world_size = 1
-        strategy = None
+        global_step = 0
 
-    module._trainer = None
     module.trainer = _Trainer()  # type: ignore[assignment]
     module.log = lambda *args, **kwargs: None  # type: ignore[method-assign]
     assert module.training_step(batch, 0) is None

@@ -85,7 +85,10 @@ def normalise_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
         else:
             result.append(item)
     filled = [f"+{group}={default}" for group, default in APPENDED_GROUPS.items() if group not in seen]
-    return filled + result, filled
+    # Hydra's argparse takes the overrides as one positional run: put the filled ones next to the user's.
+    positions = [i for i, item in enumerate(result) if "=" in item and not item.startswith("-")]
+    at = positions[-1] + 1 if positions else 0
+    return result[:at] + filled + result[at:], filled
 
 
 def _plugins_list() -> None:
