@@ -131,3 +131,24 @@ def test_submitit_local_launcher(tmp_path, dataset_cache):
                       "trainer.val_check_interval=2"], tmp_path, dataset_cache)
     assert result.returncode == 0, (result.stdout + result.stderr)[-4000:]
     assert list((tmp_path / "outputs" / "multirun").glob("*/0/checkpoints/last.ckpt"))
+
+
+def test_bench_help(tmp_path, dataset_cache):
+    result = run_cli(["bench", "--help"], tmp_path, dataset_cache)
+    assert result.returncode == 0, result.stderr
+    assert "--quick" in result.stdout and "--sensors" in result.stdout
+
+
+def test_data_generate_writes_a_readable_dataset(tmp_path, dataset_cache):
+    out = tmp_path / "generated"
+    result = run_cli(["data", "generate", "data.source.num_scenes.train=1", "data.source.num_scenes.val=1",
+                      "data.source.num_scenes.test=1", "data.source.sim.num_sweeps=6", "data.source.workers=1",
+                      f"out={out}"], tmp_path, dataset_cache)
+    assert result.returncode == 0, result.stderr[-3000:]
+    from lfplatform.data.mcap_io import read_scene
+
+    files = sorted(out.rglob("*.mcap"))
+    assert len(files) == 3
+    assert len(read_scene(files[0]).sweeps) == 6
+    line = _one_line_error(run_cli(["data", "generate"], tmp_path, dataset_cache))
+    assert "out=DIR" in line
