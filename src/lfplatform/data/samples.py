@@ -130,7 +130,9 @@ class SampleBuilder:
         return indices.tolist()
 
     # ----------------------------------------------------------------------------------------------- images
-    def _sweep_image(self, scene: Scene, sweep_index: int, augmentation: Similarity | None) -> tuple[torch.Tensor, ...]:
+    def sweep_image(
+        self, scene: Scene, sweep_index: int, augmentation: Similarity | None = None
+    ) -> tuple[torch.Tensor, ...]:
         """(channels (C, H, W), xyz (H, W, 3), valid (H, W), point_index (H, W)) of one sweep."""
         sweep = scene.sweeps[sweep_index]
         key = (scene.name, sweep_index, float(sweep.timestamp), len(sweep))
@@ -235,7 +237,7 @@ class SampleBuilder:
             return augmentation.conjugate(pose) if augmentation is not None else pose
 
         sweep_indices = [index - s for s in range(self.num_sweeps)]
-        per_sweep = [self._sweep_image(scene, i, augmentation) for i in sweep_indices]
+        per_sweep = [self.sweep_image(scene, i, augmentation) for i in sweep_indices]
         images, xyz, valid, point_index = (torch.stack(parts) for parts in zip(*per_sweep))
         sweep_to_current = torch.from_numpy(np.stack([to_current(i) for i in sweep_indices])).to(torch.float32)
 

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from lfplatform.data.batch import Batch
-from lfplatform.data.range_image import BASE_CHANNELS, MAP_CHANNELS, build_range_image
+from lfplatform.data.range_image import BASE_CHANNELS, MAP_CHANNELS
 from lfplatform.data.samples import SampleBuilder
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import Scene
@@ -96,18 +96,8 @@ def sweep_input_from_scene(scene: Scene, index: int, builder: SampleBuilder) -> 
     """
     if not 0 <= index < len(scene.sweeps):
         raise StreamingError(f"sweep index {index} is outside scene '{scene.name}' ({len(scene.sweeps)} sweeps)")
-    sweep = scene.sweeps[index]
-    extra = None
-    if builder.map_channels:
-        missing = [name for name in MAP_CHANNELS if name not in sweep.fields]
-        if missing:
-            raise StreamingError(
-                f"scene '{scene.name}' sweep {index} lacks the map fields {missing}; "
-                "use a SampleBuilder with map_channels=False for sources without a map"
-            )
-        extra = {name: sweep.fields[name] for name in MAP_CHANNELS}
-    image = build_range_image(sweep.points, builder.sensor, ring=sweep.ring)
-    return SweepInput(image.channels(extra), image.xyz, image.valid, torch.from_numpy(sweep.sensor_to_world))
+    images, xyz, valid, _ = builder.sweep_image(scene, index)
+    return SweepInput(images, xyz, valid, torch.from_numpy(scene.sweeps[index].sensor_to_world))
 
 
 def _padded_history(sweeps: Sequence[Any], num_sweeps: int) -> list[Any]:
