@@ -20,3 +20,10 @@ def test_sweep_values_are_checked():
     assert normalise_overrides(["+fusion=early,late"])[0][0] == "+fusion=early,late"
     with pytest.raises(UserError, match="unknown fusion 'nope'"):
         normalise_overrides(["+fusion=early,nope"])
+
+
+def test_every_config_group_choice_is_checked():
+    with pytest.raises(UserError, match=r"unknown data 'nope'; available: .*sim_small.* \(use data=NAME\)"):
+        normalise_overrides(["data=nope"])
+    assert "trainer=ddp_cpu" in normalise_overrides(["trainer=ddp_cpu"])[0]
+    assert "data.batch_size=2" in normalise_overrides(["data.batch_size=2"])[0]

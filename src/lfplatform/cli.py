@@ -69,17 +69,20 @@ def normalise_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
 
     Returns the new override list and the overrides that were filled in.
     """
+    groups = {p.name for p in Path(_config_dir()).iterdir() if p.is_dir() and p.name != "hydra"} | set(APPENDED_GROUPS)
     result, seen = [], set()
     for item in overrides:
         match = _GROUP_OVERRIDE.match(item)
-        if match and match["group"] in APPENDED_GROUPS and "~" not in match["prefix"]:
-            group, value = match["group"], match["value"]
-            available = _group_options(group)
-            for choice in filter(None, value.split(",")):
-                if choice not in available:
-                    raise UserError(
-                        f"unknown {group} '{choice}'; available: {', '.join(available)} (use +{group}=NAME)"
-                    )
+        if not match or match["group"] not in groups or "~" in match["prefix"]:
+            result.append(item)
+            continue
+        group, value = match["group"], match["value"]
+        available = _group_options(group)
+        spelling = f"+{group}=NAME" if group in APPENDED_GROUPS else f"{group}=NAME"
+        for choice in filter(None, value.split(",")):
+            if choice not in available:
+                raise UserError(f"unknown {group} '{choice}'; available: {', '.join(available)} (use {spelling})")
+        if group in APPENDED_GROUPS:
             seen.add(group)
             result.append(f"+{group}={value}")
         else:
