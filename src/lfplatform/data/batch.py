@@ -47,20 +47,14 @@ class Batch:
     def num_sweeps(self) -> int:
         return int(self.images.shape[1])
 
-    def to(self, device: torch.device | str, non_blocking: bool = False) -> "Batch":
-        moved = {
-            f.name: getattr(self, f.name).to(device, non_blocking=non_blocking)
-            if isinstance(getattr(self, f.name), torch.Tensor)
-            else getattr(self, f.name)
+    def _map_tensors(self, fn) -> "Batch":
+        return Batch(**{
+            f.name: fn(getattr(self, f.name)) if isinstance(getattr(self, f.name), torch.Tensor) else getattr(self, f.name)
             for f in fields(self)
-        }
-        return Batch(**moved)
+        })
+
+    def to(self, device: torch.device | str, non_blocking: bool = False) -> "Batch":
+        return self._map_tensors(lambda t: t.to(device, non_blocking=non_blocking))
 
     def pin_memory(self) -> "Batch":
-        pinned = {
-            f.name: getattr(self, f.name).pin_memory()
-            if isinstance(getattr(self, f.name), torch.Tensor)
-            else getattr(self, f.name)
-            for f in fields(self)
-        }
-        return Batch(**pinned)
+        return self._map_tensors(lambda t: t.pin_memory())
