@@ -31,6 +31,9 @@ evaluation:
   forecast_recall: {vehicle: 0.8, pedestrian: 0.8, bicycle: 0.6}
   forecast_iou: 0.5
   forecast_times: [0.0, 1.0, 3.0]
+  # Forecast that validate/test score: `model`, or `zero_motion` (the detector's t = 0 boxes held still: a
+  # reference that shows how much of the L2 error is motion).
+  forecast: model
   # Validation batches whose images and BEV plots go to the dashboard each validation epoch.
   log_images: 1
 

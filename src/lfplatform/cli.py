@@ -1,5 +1,5 @@
 """The ``lfplatform`` command: ``fit | validate | test | predict`` and ``data generate`` (Hydra apps),
-``plugins list`` and ``bench``.
+``plugins list``, ``bench`` and ``ablate``.
 
 The subcommand is kept in the environment variable ``LFPLATFORM_COMMAND`` and removed from ``sys.argv``
 before Hydra parses it: Lightning's DDP launcher re-executes ``sys.argv`` for ranks > 0, and those
@@ -16,7 +16,7 @@ from pathlib import Path
 
 COMMAND_ENV = "LFPLATFORM_COMMAND"
 HYDRA_COMMANDS = ("fit", "validate", "test", "predict", "data")
-COMMANDS = HYDRA_COMMANDS + ("plugins", "bench")
+COMMANDS = HYDRA_COMMANDS + ("plugins", "bench", "ablate")
 # Config groups that are not in the primary defaults list (so that ``+fusion=...`` works as typed) and the
 # choice filled in when the user gives none.
 APPENDED_GROUPS = {"fusion": "proposed", "curriculum": "uncertainty", "head": "vehicle"}
@@ -31,6 +31,8 @@ commands:
   predict        run a checkpoint over a split and write its detections and forecasts
   data generate  write a dataset: lfplatform data generate data=<preset> out=DIR
   plugins list   list the registered fusion, curriculum, head and source parts and where they come from
+  ablate         the reproduction study: train and test the paper's ablation rows on data=simbench over
+                 seeds (resumable, --background) and write the tables (`lfplatform ablate --help`)
   bench          measure latency per stage, streaming vs full, throughput, FLOP/s, RV vs BEV range scaling
                  (`lfplatform bench --help` for its options)
 
@@ -154,6 +156,10 @@ def main(argv: list[str] | None = None) -> None:
             sys.exit(2)
         _plugins_list()
         return
+    if command == "ablate":
+        from lfplatform.study.command import main as ablate_main
+
+        sys.exit(ablate_main(args))
     if command == "bench":
         from lfplatform.bench.run import main as bench_main
 

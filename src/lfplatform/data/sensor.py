@@ -95,7 +95,8 @@ class SensorSpec:
     @classmethod
     def preset(cls, name: str) -> "SensorSpec":
         """One of :data:`SENSOR_PRESETS`: ``hdl64e`` (64 x 2048, ATG4D-like), ``hdl32e`` (32 x 1024,
-        nuScenes-like, 20 Hz) or ``small`` (the HDL-32E beams at 512 columns, for CPU training)."""
+        nuScenes-like, 20 Hz) ``small`` (the HDL-32E beams at 512 columns, for CPU training) or ``small256`` (the same at 256 columns:
+        the CPU reproduction study, ``data=simbench``)."""
         if name not in SENSOR_PRESETS:
             raise ValueError(f"unknown sensor preset '{name}'; available: {', '.join(sorted(SENSOR_PRESETS))}")
         return SENSOR_PRESETS[name]
@@ -105,4 +106,5 @@ SENSOR_PRESETS: dict[str, SensorSpec] = {
     "hdl64e": SensorSpec("hdl64e", _HDL64E, 2048, rotation_hz=10.0, max_range=120.0),
     "hdl32e": SensorSpec("hdl32e", _HDL32E, 1024, rotation_hz=20.0, max_range=100.0),
     "small": SensorSpec("small", _HDL32E, 512, rotation_hz=10.0, max_range=70.0),
+    "small256": SensorSpec("small256", _HDL32E, 256, rotation_hz=10.0, max_range=70.0),
 }

@@ -177,8 +177,9 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
 
 
 def report_results(cfg: DictConfig, trainer: L.Trainer, module, stage: str, run_dir: Path) -> None:
-    """Save every metric (metrics_<stage>.json), the paper-style table (results_<stage>.md / .json), log the
+    """Save every metric (metrics_<stage>.json), the calibration curves (calibration_<stage>.json), the paper-style table (results_<stage>.md / .json), log the
     table to the dashboard and print it with the run directory."""
+    from lfplatform.evaluation.calibration_file import write_calibration
     from lfplatform.evaluation.tables import log_results_table, results_markdown, write_results
 
     classes = module.classes[1:]
@@ -187,6 +188,7 @@ def report_results(cfg: DictConfig, trainer: L.Trainer, module, stage: str, run_
     metrics = module.last_metrics
     (run_dir / f"metrics_{stage}.json").write_text(json.dumps(metrics, indent=2, sort_keys=True, allow_nan=True))
     write_results(run_dir, stage, metrics, classes, times, iou_thresholds=iou)
+    write_calibration(run_dir / f"calibration_{stage}.json", module.last_calibration, module.future_interval)
     log_results_table(trainer.loggers, stage, metrics, classes, times, step=trainer.global_step, iou_thresholds=iou)
     print(results_markdown(metrics, classes, times, stage=stage, iou_thresholds=iou), flush=True)
     print(f"run directory: {run_dir.resolve()}", flush=True)

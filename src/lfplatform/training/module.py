@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from typing import Any, Callable
 
 import lightning as L
@@ -16,6 +17,7 @@ import torch
 from lfplatform.data.batch import Batch
 from lfplatform.data.structures import CLASS_NAMES
 from lfplatform.decode.postprocess import detect_objects
+from lfplatform.decode.zero_motion import FORECASTS, apply_forecast
 from lfplatform.evaluation.figures import log_calibration_figure, log_validation_figures
 from lfplatform.losses import LaserFlowLoss
 from lfplatform.metrics import BEVAveragePrecision, ForecastL2AtRecall, RegionOfInterest, TrajectoryCalibration
@@ -65,6 +67,9 @@ class LaserFlowModule(L.LightningModule):
         self.classes = tuple(classes)
         self.optimizer_cfg, self.scheduler_cfg = dict(optimizer), dict(scheduler)
         self.postprocess_cfg, self.evaluation_cfg = dict(postprocess), dict(evaluation)
+        self.forecast = str(self.evaluation_cfg.get("forecast", "model"))
+        if self.forecast not in FORECASTS:
+            raise ValueError(f"evaluation.forecast must be one of {', '.join(FORECASTS)}, got {self.forecast!r}")
         self.future_interval = float(future_interval)
         lookup = [self.classes.index(name) if name in self.classes else 0 for name in CLASS_NAMES]
         self.register_buffer("class_lookup", torch.tensor(lookup, dtype=torch.long), persistent=False)
@@ -73,6 +78,7 @@ class LaserFlowModule(L.LightningModule):
         self.last_metrics: dict[str, float] = {}
         self.last_calibration: dict[str, Any] = {}
         self.last_metrics_step = -1
+        self._forward_seconds, self._forward_samples = 0.0, 0
         self._build_metrics()
 
     # ------------------------------------------------------------------ metrics
@@ -150,7 +156,13 @@ class LaserFlowModule(L.LightningModule):
         self._evaluate_batch("test", batch, batch_idx)
 
     def _evaluate_batch(self, stage: str, batch: Batch, batch_idx: int) -> None:
-        out, losses = self._losses(batch)
+        started = time.perf_counter()
+        out = self.network(batch)
+        if out.logits.is_cuda:
+            torch.cuda.synchronize(out.logits.device)
+        self._forward_seconds += time.perf_counter() - started
+        self._forward_samples += batch.batch_size
+        losses = self.loss(out, batch, self.class_lookup[batch.cls], self.curriculum)
         self._log_losses(stage, losses, batch.batch_size)
         detections = self.detect(out, batch)
         targets = self.frame_targets(batch)
@@ -162,8 +174,10 @@ class LaserFlowModule(L.LightningModule):
                 hook(self, batch, out, detections, targets, stage=stage)
 
     def detect(self, out, batch: Batch) -> list[dict[str, torch.Tensor]]:
-        """Objects per frame (see lfplatform.decode.postprocess.detect_objects), with frame ids."""
+        """Objects per frame (see lfplatform.decode.postprocess.detect_objects), with frame ids; with
+        ``evaluation.forecast=zero_motion`` their t = 0 boxes held still (the zero-motion reference)."""
         detections = detect_objects(out, batch.xyz[:, 0], batch.valid[:, 0], **self.postprocess_cfg)
+        detections = apply_forecast(detections, self.forecast)
         for b, frame in enumerate(detections):
             frame["frame_id"] = batch.frame_id[b] if batch.frame_id else None
         return detections
@@ -185,6 +199,10 @@ class LaserFlowModule(L.LightningModule):
             results[name] = float(value)
         calibration = self.calibration_metric.compute()
         results["calibration/miscalibration"] = float(calibration["miscalibration"])
+        if self._forward_samples:
+            results["runtime/forward_ms_per_sample"] = 1000.0 * self._forward_seconds / self._forward_samples
+        results["model/parameters"] = float(sum(p.numel() for p in self.network.parameters()))
+        self._forward_seconds, self._forward_samples = 0.0, 0
         self.last_calibration = {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in calibration.items()}
         if int(self.evaluation_cfg.get("log_images", 0)) > 0:
             log_calibration_figure(self, self.last_calibration, stage=stage)

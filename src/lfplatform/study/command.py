@@ -1,0 +1,93 @@
+"""``lfplatform ablate``: run a study's rows (resumable, optionally in the background) and write its report."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from lfplatform.study.definition import StudyDefinitionError, available_studies, load_study
+
+DESCRIPTION = """\
+Train and test every row of a study (default: the paper's ablations on data=simbench), then write the
+paper-style tables, the orderings check and calibration plots to a markdown report and the dashboard.
+Finished runs are never rerun: run the same command again to resume a stopped study.
+Anything after the options is a Hydra override passed to every fit and test (e.g. logger=wandb)."""
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lfplatform ablate", description=DESCRIPTION,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--study", default="simbench",
+                   help=f"a shipped study ({', '.join(available_studies())}) or a study .yaml (default: simbench)")
+    p.add_argument("--output", type=Path, default=None, help="study folder (default: outputs/study/<study name>)")
+    p.add_argument("--report-to", type=Path, default=None, help="markdown report (default: <output>/results.md)")
+    p.add_argument("--seeds", default=None, help="comma-separated subset of the study's seeds")
+    p.add_argument("--rows", default=None, help="comma-separated subset of the study's rows")
+    p.add_argument("--background", action="store_true",
+                   help="start detached; output goes to <output>/ablate.log (rerun without it to resume in front)")
+    p.add_argument("--status", action="store_true", help="list every run's state and exit")
+    p.add_argument("--report-only", action="store_true", help="write the report from the finished runs and exit")
+    p.add_argument("overrides", nargs="*", help="Hydra overrides added to every fit and test")
+    return p
+
+
+def _subset(text: str | None, allowed, what: str, convert=str):
+    if text is None:
+        return None
+    try:
+        chosen = [convert(item) for item in text.split(",") if item]
+    except ValueError:
+        raise StudyDefinitionError(f"--{what} takes a comma-separated list, got {text!r}") from None
+    unknown = [item for item in chosen if item not in allowed]
+    if unknown or not chosen:
+        raise StudyDefinitionError(f"--{what}: {unknown or text!r} not in the study; available: {', '.join(map(str, allowed))}")
+    return chosen
+
+
+def _logger_choice(study_common: tuple[str, ...], overrides: list[str]) -> str:
+    choice = "wandb"
+    for item in (*study_common, *overrides):
+        if item.startswith("logger="):
+            choice = item.split("=", 1)[1]
+    return choice
+
+
+def main(argv: list[str]) -> int:
+    from lfplatform.study.report import write_report
+    from lfplatform.study.runner import StudyBusyError, run_study, start_in_background, study_status
+
+    args = parser().parse_args(argv)
+    try:
+        study = load_study(args.study)
+        seeds = _subset(args.seeds, study.seeds, "seeds", int)
+        rows = _subset(args.rows, list(study.rows), "rows")
+        for row in rows or []:
+            evaluated = study.rows[row].evaluate
+            if evaluated and evaluated not in rows:
+                raise StudyDefinitionError(f"--rows: '{row}' tests the checkpoint of '{evaluated}'; include it too")
+        root = (args.output or Path("outputs") / "study" / study.name).resolve()
+        report = (args.report_to or root / "results.md").resolve()
+        if args.status:
+            for key, seed, state in study_status(study, root):
+                print(f"{key}/seed{seed}: {state}")
+            return 0
+        if args.background:
+            forwarded = [a for a in argv if a != "--background"]
+            forwarded += [] if args.output else ["--output", str(root)]
+            forwarded += [] if args.report_to else ["--report-to", str(report)]
+            pid = start_in_background(forwarded, root)
+            print(f"lfplatform ablate: study '{study.name}' started in the background (pid {pid}); "
+                  f"follow it with `tail -f {root / 'ablate.log'}`, check it with `lfplatform ablate --status"
+                  f"{'' if args.study == 'simbench' else ' --study ' + args.study} --output {root}`")
+            return 0
+        failures = [] if args.report_only else run_study(study, root, args.overrides, seeds=seeds, rows=rows)
+        path = write_report(study, root, report, logger=_logger_choice(study.common, args.overrides))
+        print(f"report written to {path}", flush=True)
+        if failures:
+            print("lfplatform ablate: error: these runs failed (rerun to retry them): " + "; ".join(failures), file=sys.stderr)
+            return 1
+        return 0
+    except (StudyDefinitionError, StudyBusyError) as err:
+        print(f"lfplatform ablate: error: {err}", file=sys.stderr)
+        return 2

@@ -1,0 +1,269 @@
+"""A study's finished rows as the paper's tables (mean +- std over seeds), the checks of the paper's orderings,
+calibration plots (PNG) and the same tables on the dashboard.
+
+The report is written between two marker lines of the target markdown file; text outside them (the
+discussion) is kept when the report is regenerated.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from lfplatform.evaluation.tables import _atomic_write_text, read_results
+from lfplatform.study.definition import Ordering, Study, Table
+from lfplatform.study.runner import seed_directory, test_finished
+
+BEGIN = "<!-- lfplatform ablate: generated from here; edits up to the end marker are overwritten -->"
+END = "<!-- lfplatform ablate: generated up to here -->"
+DEFAULT_TIMES = (0.0, 1.0, 3.0)
+
+
+def collect(study: Study, root: Path) -> dict[str, list[dict[str, Any]]]:
+    """Per row, one entry per tested seed: {"seed", "metrics" (results_test.json's), "timing"}."""
+    results: dict[str, list[dict[str, Any]]] = {}
+    for key in study.rows:
+        entries = []
+        for seed in study.seeds:
+            if not test_finished(root, key, seed):
+                continue
+            directory = seed_directory(root, key, seed)
+            payload = read_results(directory / "test" / "results_test.json")
+            timing_path = directory / "timing.json"
+            timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {}
+            entries.append({"seed": seed, "metrics": payload["metrics"], "times": payload.get("times"), "timing": timing})
+        results[key] = entries
+    return results
+
+
+def summarize(values: Sequence[float]) -> tuple[float, float, int]:
+    """(mean, sample standard deviation (NaN for fewer than 2), count) of the finite values."""
+    finite = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
+    if finite.size == 0:
+        return math.nan, math.nan, 0
+    std = float(finite.std(ddof=1)) if finite.size > 1 else math.nan
+    return float(finite.mean()), std, int(finite.size)
+
+
+def _values(entries: Sequence[Mapping[str, Any]], metric: str) -> list[float]:
+    return [float(entry["metrics"].get(metric, math.nan)) for entry in entries]
+
+
+def format_cell(mean: float, std: float, scale: float, digits: int) -> str:
+    if not math.isfinite(mean):
+        return "-"
+    text = f"{mean * scale:.{digits}f}"
+    return f"{text} ± {std * scale:.{digits}f}" if math.isfinite(std) else text
+
+
+def _iou_label(name: str) -> str:
+    return "0.7 IoU" if name == "vehicle" else "0.5 IoU"
+
+
+def table_markdown(table: Table, results: Mapping[str, Sequence[Mapping[str, Any]]], times: Sequence[float]) -> str:
+    """One paper-format table: AP (%) and L2 (cm) at each horizon per class, mean ± std over the seeds."""
+    several = len(table.classes) > 1
+    header, rule = ["Experiment"], ["---"]
+    for name in table.classes:
+        prefix = f"{name} " if several else ""
+        header.append(f"{prefix}AP (%) {_iou_label(name)}")
+        header += [f"{prefix}L2 (cm) {t:.1f} s" for t in times]
+        rule += ["---:"] * (1 + len(times))
+    header.append("seeds")
+    rule.append("---:")
+    lines = [f"### {table.title}", "", "| " + " | ".join(header) + " |", "|" + "|".join(rule) + "|"]
+    for key, label in table.rows:
+        entries = results.get(key, [])
+        cells = [label]
+        for name in table.classes:
+            cells.append(format_cell(*summarize(_values(entries, f"AP/{name}"))[:2], 100.0, 1))
+            cells += [format_cell(*summarize(_values(entries, f"{name}/l2@{float(t)}s"))[:2], 100.0, 0) for t in times]
+        cells.append(str(len(entries)))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def details_markdown(study: Study, results: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
+    """Per row: the recall at which L2 was measured, calibration error, runtime and size."""
+    lines = [
+        "### Run details (mean ± std over seeds)",
+        "",
+        "| Row | vehicle recall at L2 (%) | miscalibration | fit (min) | test (min) | forward (ms / sample) | parameters |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for key, row in study.rows.items():
+        entries = results.get(key, [])
+        fit = [entry["timing"].get("fit_seconds", math.nan) for entry in entries]
+        test = [entry["timing"].get("test_seconds", math.nan) for entry in entries]
+        parameters = summarize(_values(entries, "model/parameters"))[0]
+        lines.append("| " + " | ".join([
+            row.label,
+            format_cell(*summarize(_values(entries, "vehicle/recall"))[:2], 100.0, 0),
+            format_cell(*summarize(_values(entries, "calibration/miscalibration"))[:2], 1.0, 3),
+            format_cell(*summarize(fit)[:2], 1 / 60, 1) if row.trained else "-",
+            format_cell(*summarize(test)[:2], 1 / 60, 1),
+            format_cell(*summarize(_values(entries, "runtime/forward_ms_per_sample"))[:2], 1.0, 0),
+            f"{parameters:,.0f}" if math.isfinite(parameters) else "-",
+        ]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def ordering_verdict(ordering: Ordering, results: Mapping[str, Sequence[Mapping[str, Any]]]) -> tuple[str, str]:
+    """(verdict, evidence) for one claim, compared seed by seed on the seeds both rows finished."""
+    better = {entry["seed"]: float(entry["metrics"].get(ordering.metric, math.nan)) for entry in results.get(ordering.better, [])}
+    worse = {entry["seed"]: float(entry["metrics"].get(ordering.metric, math.nan)) for entry in results.get(ordering.worse, [])}
+    seeds = sorted(s for s in set(better) & set(worse) if math.isfinite(better[s]) and math.isfinite(worse[s]))
+    if not seeds:
+        return "not measured", "no seed where both rows have this metric"
+    sign = 1.0 if ordering.higher_is_better else -1.0
+    margins = np.asarray([sign * (better[s] - worse[s]) for s in seeds])  # > 0: the claim holds on that seed
+    scale, unit = (100.0, "pp") if ordering.higher_is_better else (100.0, "cm")
+    mean, std, count = summarize(list(margins))
+    if (margins > 0).all():
+        verdict = "holds" if count > 1 else "holds (1 seed)"
+    elif (margins < 0).all():
+        verdict = "does not hold" if count > 1 else "does not hold (1 seed)"
+    else:
+        verdict = "mixed across seeds"
+    per_seed = ", ".join(f"{m * scale:+.1f}" for m in margins)
+    evidence = f"margin {format_cell(mean, std, scale, 1)} {unit} (per seed: {per_seed})"
+    return verdict, evidence
+
+
+def orderings_markdown(study: Study, results: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
+    lines = [
+        "### The paper's orderings, checked",
+        "",
+        "Margin: how much the first row beats the second (positive: as the paper found), paired by seed.",
+        "",
+        "| Claim | Metric | Verdict | Evidence |",
+        "|---|---|---|---|",
+    ]
+    for ordering in study.orderings:
+        verdict, evidence = ordering_verdict(ordering, results)
+        claim = f"{study.rows[ordering.better].label} beats {study.rows[ordering.worse].label}"
+        lines.append(f"| {claim} | {ordering.metric} | **{verdict}** | {evidence} |")
+    return "\n".join(lines) + "\n"
+
+
+def _calibration_png(study: Study, root: Path, key: str, target: Path) -> Path | None:
+    import matplotlib.image
+
+    from lfplatform.evaluation.calibration_file import read_calibration
+    from lfplatform.evaluation.figures import calibration_figure
+
+    for seed in study.seeds:
+        path = seed_directory(root, key, seed) / "test" / "calibration_test.json"
+        if path.is_file():
+            calibration = read_calibration(path)
+            image = calibration_figure(calibration, time_step=calibration.pop("time_step"))
+            matplotlib.image.imsave(target, image)
+            return target
+    return None
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^a-z0-9]+", "_", text.lower()).strip("_")
+
+
+def mean_rows(table: Table, results: Mapping[str, Sequence[Mapping[str, Any]]]) -> dict[str, dict[str, float]]:
+    """{label: {metric: mean over seeds}} of a table, as the dashboards' results tables take them."""
+    rows = {}
+    for key, label in table.rows:
+        entries = results.get(key, [])
+        metrics = sorted({name for entry in entries for name in entry["metrics"]})
+        rows[label] = {name: summarize(_values(entries, name))[0] for name in metrics}
+    return rows
+
+
+def log_to_dashboard(study: Study, results, root: Path, logger_name: str, times: Sequence[float],
+                     images: Mapping[str, Path]) -> int:
+    """Log every table (means) and calibration plot to a run ``<root>/report`` of ``logger_name``'s dashboard;
+    returns how many tables a dashboard took."""
+    import matplotlib.image
+    from omegaconf import OmegaConf
+
+    from lfplatform.cli import _config_dir
+    from lfplatform.evaluation.figures import send_image
+    from lfplatform.evaluation.tables import log_results_table
+    from lfplatform.training.commands import build_loggers
+
+    logger_cfg = OmegaConf.load(Path(_config_dir()) / "logger" / f"{logger_name}.yaml")
+    directory = root / "report"
+    directory.mkdir(parents=True, exist_ok=True)
+    loggers = build_loggers(OmegaConf.create({"logger": logger_cfg}), directory)
+    sent = 0
+    for number, table in enumerate(study.tables, start=1):
+        rows = {label: values for label, values in mean_rows(table, results).items() if values}
+        if rows:
+            sent += log_results_table(loggers, f"study_table{number}", rows, table.classes, times)
+    for key, path in images.items():
+        send_image(loggers, f"study/calibration_{key}", (matplotlib.image.imread(path)[..., :3] * 255).astype(np.uint8),
+                   step=0, caption=study.rows[key].label)
+    for logger in loggers:
+        logger.finalize("success")
+    return sent
+
+
+def report_markdown(study: Study, root: Path, results, times: Sequence[float], images: Mapping[str, Path],
+                    target: Path, provenance: Mapping[str, Any]) -> str:
+    done = sum(len(entries) for entries in results.values())
+    total = len(study.rows) * len(study.seeds)
+    parts = [
+        BEGIN,
+        "",
+        f"Study `{study.name}` ({study.source}): {done} of {total} row runs finished "
+        f"(rows x seeds {', '.join(map(str, study.seeds))}). Test split; AP in %, L2 in cm.",
+        "",
+    ]
+    latest = (provenance.get("invocations") or [{}])[-1]
+    if latest:
+        parts += [
+            f"- Command: `{' '.join(latest.get('command', []))}`",
+            f"- Commit: `{latest.get('commit', 'unknown')}`; started {latest.get('started', '?')} on "
+            f"{latest.get('cpus', '?')} CPUs",
+            f"- Common overrides: `{' '.join(study.common)}`",
+            "",
+        ]
+    parts += [table_markdown(table, results, times) for table in study.tables]
+    parts.append(details_markdown(study, results))
+    if study.orderings:
+        parts.append(orderings_markdown(study, results))
+    for key, path in images.items():
+        relative = Path(path).resolve().relative_to(target.parent.resolve())
+        parts += [f"### Calibration: {study.rows[key].label} (first seed)", "", f"![calibration of {key}]({relative})", ""]
+    parts.append(END)
+    return "\n".join(parts) + "\n"
+
+
+def write_report(study: Study, root: Path, target: Path, *, logger: str | None = None) -> Path:
+    """Write the generated report into ``target`` (between the markers; a new file gets a heading), the
+    calibration PNGs beside it, and, with ``logger``, the same tables on that dashboard."""
+    results = collect(study, root)
+    times = next((tuple(e["times"]) for entries in results.values() for e in entries if e.get("times")), DEFAULT_TIMES)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    images = {}
+    for key in study.calibration:
+        png = _calibration_png(study, root, key, target.parent / f"{target.stem}_calibration_{_slug(key)}.png")
+        if png is not None:
+            images[key] = png
+    provenance_path = root / "study.json"
+    provenance = json.loads(provenance_path.read_text()) if provenance_path.is_file() else {}
+    block = report_markdown(study, root, results, times, images, target, provenance)
+    existing = target.read_text(encoding="utf-8") if target.is_file() else ""
+    if BEGIN in existing and END in existing:
+        head, rest = existing.split(BEGIN, 1)
+        text = head + block.rstrip("\n") + rest.split(END, 1)[1]
+    elif existing:
+        text = existing.rstrip("\n") + "\n\n" + block
+    else:
+        text = f"# Results: study `{study.name}`\n\n" + block
+    _atomic_write_text(target, text)
+    if logger:
+        log_to_dashboard(study, results, root, logger, times, images)
+    return target

@@ -1,0 +1,261 @@
+"""Train and test every row of a study, one ``lfplatform`` subprocess per step, resumable.
+
+Layout under the study folder ``root``::
+
+    study.json                       every invocation: command, commit, time
+    ablate.lock                      pid of the runner working on this folder (one at a time)
+    ablate.log                       output of a --background runner
+    <row>/seed<k>/fit/               the training run (checkpoints/, results_val.json when finished)
+    <row>/seed<k>/test/              the test run (results_test.json, calibration_test.json when finished)
+    <row>/seed<k>/fit.log, test.log  the subprocesses' output
+    <row>/seed<k>/timing.json        wall seconds of fit (summed over resumes) and test
+
+A step is finished when its results file exists; finished steps are never rerun. A fit that stopped leaves
+``checkpoints/last.ckpt`` (written at every validation) and continues from it. Runs go seed by seed, so a study
+stopped early has every row at the first seed before any at the second.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+from lfplatform.study.definition import Row, Study
+
+PYTHON_CLI = [sys.executable, "-m", "lfplatform.cli"]
+
+
+class StudyBusyError(RuntimeError):
+    """Another runner holds the study folder."""
+
+
+def seed_directory(root: Path, row_key: str, seed: int) -> Path:
+    return root / row_key / f"seed{seed}"
+
+
+def checkpoint_of(root: Path, row: Row, seed: int) -> Path:
+    """The checkpoint a row tests: its own final one, or that of the row it evaluates."""
+    return seed_directory(root, row.evaluate or row.key, seed) / "fit" / "checkpoints" / "last.ckpt"
+
+
+def fit_finished(root: Path, row_key: str, seed: int) -> bool:
+    return (seed_directory(root, row_key, seed) / "fit" / "results_val.json").is_file()
+
+
+def test_finished(root: Path, row_key: str, seed: int) -> bool:
+    return (seed_directory(root, row_key, seed) / "test" / "results_test.json").is_file()
+
+
+def row_state(root: Path, row: Row, seed: int) -> str:
+    """``done`` (tested), ``trained`` (fit finished, test pending), ``partial`` (a checkpoint to resume from),
+    or ``pending``."""
+    if test_finished(root, row.key, seed):
+        return "done"
+    if row.trained and fit_finished(root, row.key, seed):
+        return "trained"
+    if row.trained and checkpoint_of(root, row, seed).is_file():
+        return "partial"
+    return "pending"
+
+
+def study_status(study: Study, root: Path) -> list[tuple[str, int, str]]:
+    """(row key, seed, state) of every run, in run order."""
+    return [(key, seed, row_state(root, study.rows[key], seed)) for seed, key in run_order(study)]
+
+
+def run_order(study: Study, seeds: Iterable[int] | None = None, rows: Iterable[str] | None = None) -> list[tuple[int, str]]:
+    """(seed, row key) pairs: seed-major; within a seed the trained rows first, then the evaluation-only ones."""
+    keys = list(rows) if rows is not None else list(study.rows)
+    ordered = [k for k in keys if study.rows[k].trained] + [k for k in keys if not study.rows[k].trained]
+    return [(seed, key) for seed in (list(seeds) if seeds is not None else study.seeds) for key in ordered]
+
+
+# ------------------------------------------------------------------------------------------------ the lock
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def acquire_lock(root: Path) -> Path:
+    """Create ``root/ablate.lock`` holding this pid; a lock left by a dead process is taken over."""
+    root.mkdir(parents=True, exist_ok=True)
+    lock = root / "ablate.lock"
+    for _ in range(2):
+        try:
+            descriptor = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and _alive(pid):
+                raise StudyBusyError(
+                    f"another `lfplatform ablate` (pid {pid}) is working on {root}; wait for it, or stop it with "
+                    f"`kill {pid}` and rerun to resume"
+                ) from None
+            lock.unlink(missing_ok=True)
+            continue
+        with os.fdopen(descriptor, "w") as stream:
+            stream.write(f"{os.getpid()}\n")
+        return lock
+    raise StudyBusyError(f"cannot take the lock {lock}; remove it if no `lfplatform ablate` is running")
+
+
+# ------------------------------------------------------------------------------------------------ provenance
+
+
+def source_commit() -> str:
+    """The git commit of the lfplatform source in use (``+dirty`` with uncommitted changes), or its version."""
+    source = Path(__file__).resolve().parents[3]
+    try:
+        commit = subprocess.run(["git", "-C", str(source), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(source), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10, check=True).stdout.strip()
+        return commit + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            return f"lfplatform {version('lfplatform')} (not a git checkout)"
+        except PackageNotFoundError:
+            return "unknown"
+
+
+def record_invocation(root: Path, study: Study, command: list[str]) -> None:
+    path = root / "study.json"
+    history = json.loads(path.read_text()) if path.is_file() else {"study": study.name, "invocations": []}
+    history["source"] = study.source
+    history["invocations"].append({
+        "command": command,
+        "commit": source_commit(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "cpus": os.cpu_count(),
+    })
+    temporary = path.with_suffix(".json.partial")
+    temporary.write_text(json.dumps(history, indent=2) + "\n")
+    os.replace(temporary, path)
+
+
+# ------------------------------------------------------------------------------------------------ running
+
+
+def _add_timing(directory: Path, stage: str, seconds: float) -> None:
+    path = directory / "timing.json"
+    timing = json.loads(path.read_text()) if path.is_file() else {}
+    timing[f"{stage}_seconds"] = timing.get(f"{stage}_seconds", 0.0) + seconds
+    path.write_text(json.dumps(timing, indent=2) + "\n")
+
+
+def _run_step(arguments: list[str], log_path: Path) -> tuple[int, float]:
+    """Run one lfplatform command, its output appended to ``log_path``; stopped with this process."""
+    started = time.perf_counter()
+    with open(log_path, "a", encoding="utf-8") as log:
+        log.write(f"\n$ lfplatform {' '.join(arguments)}\n")
+        log.flush()
+        child = subprocess.Popen(PYTHON_CLI + arguments, stdout=log, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL)
+        try:
+            code = child.wait()
+        finally:
+            if child.poll() is None:
+                child.terminate()
+                try:
+                    child.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    child.kill()
+    return code, time.perf_counter() - started
+
+
+def fit_arguments(study: Study, row: Row, seed: int, root: Path, extra: list[str]) -> list[str]:
+    directory = seed_directory(root, row.key, seed) / "fit"
+    arguments = ["fit", *study.common, *row.overrides, *extra, f"seed={seed}", f"hydra.run.dir={directory}"]
+    resume = directory / "checkpoints" / "last.ckpt"
+    if resume.is_file():
+        arguments.append(f"ckpt_path={resume}")
+    return arguments
+
+
+def test_arguments(study: Study, row: Row, seed: int, root: Path, extra: list[str]) -> list[str]:
+    directory = seed_directory(root, row.key, seed) / "test"
+    return ["test", *study.common, *row.overrides, *extra, f"seed={seed}", f"hydra.run.dir={directory}",
+            f"ckpt_path={checkpoint_of(root, row, seed)}"]
+
+
+def run_study(
+    study: Study,
+    root: Path,
+    extra: list[str] | None = None,
+    *,
+    seeds: Iterable[int] | None = None,
+    rows: Iterable[str] | None = None,
+    echo: Callable[[str], None] = print,
+) -> list[str]:
+    """Fit and test every (seed, row) not finished yet; returns the failed runs as "row/seed<k> (log)".
+
+    A failed fit leaves its row's test (and the rows that evaluate it) for a later rerun; the other rows go on.
+    """
+    extra = list(extra or [])
+    failures: list[str] = []
+    lock = acquire_lock(root)
+    previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    try:
+        record_invocation(root, study, ["lfplatform", *sys.argv[1:]])
+        plan = run_order(study, seeds, rows)
+        for number, (seed, key) in enumerate(plan, start=1):
+            row = study.rows[key]
+            directory = seed_directory(root, key, seed)
+            directory.mkdir(parents=True, exist_ok=True)
+            name = f"{key}/seed{seed}"
+            if test_finished(root, key, seed):
+                echo(f"[{number}/{len(plan)}] {name}: done, skipped")
+                continue
+            if row.trained and not fit_finished(root, key, seed):
+                resuming = (directory / "fit" / "checkpoints" / "last.ckpt").is_file()
+                echo(f"[{number}/{len(plan)}] {name}: {'resuming' if resuming else 'training'} (log {directory / 'fit.log'})")
+                code, seconds = _run_step(fit_arguments(study, row, seed, root, extra), directory / "fit.log")
+                _add_timing(directory, "fit", seconds)
+                if code != 0 or not fit_finished(root, key, seed):
+                    failures.append(f"{name} fit (exit {code}, see {directory / 'fit.log'})")
+                    echo(f"[{number}/{len(plan)}] {name}: fit FAILED (exit {code}); see {directory / 'fit.log'}")
+                    continue
+            if not checkpoint_of(root, row, seed).is_file():
+                failures.append(f"{name} test (no checkpoint {checkpoint_of(root, row, seed)})")
+                echo(f"[{number}/{len(plan)}] {name}: no checkpoint to test ({checkpoint_of(root, row, seed)})")
+                continue
+            echo(f"[{number}/{len(plan)}] {name}: testing (log {directory / 'test.log'})")
+            code, seconds = _run_step(test_arguments(study, row, seed, root, extra), directory / "test.log")
+            _add_timing(directory, "test", seconds)
+            if code != 0 or not test_finished(root, key, seed):
+                failures.append(f"{name} test (exit {code}, see {directory / 'test.log'})")
+                echo(f"[{number}/{len(plan)}] {name}: test FAILED (exit {code}); see {directory / 'test.log'}")
+            else:
+                echo(f"[{number}/{len(plan)}] {name}: done in {seconds:.0f} s of testing")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        lock.unlink(missing_ok=True)
+    return failures
+
+
+def start_in_background(arguments: list[str], root: Path) -> int:
+    """Start ``lfplatform ablate ARGUMENTS`` detached from this terminal, its output appended to
+    ``root/ablate.log``; returns its pid."""
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / "ablate.log", "a", encoding="utf-8") as log:
+        child = subprocess.Popen(PYTHON_CLI + ["ablate", *arguments], stdout=log, stderr=subprocess.STDOUT,
+                                 stdin=subprocess.DEVNULL, start_new_session=True)
+    return child.pid
