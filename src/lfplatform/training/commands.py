@@ -202,6 +202,11 @@ def run(command: str, cfg: DictConfig) -> None:
     filled = os.environ.get("LFPLATFORM_FILLED_DEFAULTS")
     if filled:
         log.info("filled in defaults: %s", filled)
+    from lfplatform.decode.zero_motion import FORECASTS
+
+    forecast = cfg.evaluation.get("forecast", "model")
+    if forecast not in FORECASTS:
+        raise ConfigValueError(f"evaluation.forecast={forecast} is not a forecast; use one of {', '.join(FORECASTS)}")
     run_dir = run_directory()
     L.seed_everything(int(cfg.seed), workers=True)
     checkpoint = resolve_checkpoint(cfg)

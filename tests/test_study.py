@@ -1,0 +1,333 @@
+"""The reproduction study: its definition composes into the paper's rows, the zero-motion reference, the report's
+numbers and verdicts, the lock, and (slow) a tiny study run end to end, resumed and rerun."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from omegaconf import OmegaConf
+
+from lfplatform.cli import _config_dir, normalise_overrides
+from lfplatform.decode.zero_motion import apply_forecast, hold_still
+from lfplatform.evaluation.tables import write_results
+from lfplatform.metrics import ForecastL2AtRecall
+from lfplatform.study.definition import StudyDefinitionError, load_study
+from lfplatform.study.report import BEGIN, END, collect, ordering_verdict, table_markdown, write_report
+from lfplatform.study.runner import StudyBusyError, acquire_lock, row_state, seed_directory, study_status
+
+from conftest import LFPLATFORM, TINY_RUN, run_cli
+
+PAPER_ROWS = {
+    "Early Fusion", "No Transformer Network", "Global Ego-Motion Feature", "Proposed Method", "No Uncertainty",
+    "No Learning Curriculum", "Weight-based Curriculum", "Multi-Class",
+}
+
+
+def _compose(overrides: list[str]):
+    GlobalHydra.instance().clear()
+    normalised, _ = normalise_overrides(overrides)
+    with initialize_config_dir(config_dir=_config_dir(), version_base="1.3"):
+        return compose(config_name="lfplatform", overrides=normalised)
+
+
+@pytest.mark.parametrize("name", ["simbench", "simbench-full"])
+def test_shipped_study_rows_compose_into_the_paper_ablations(name):
+    study = load_study(name)
+    assert {row.label for row in study.rows.values() if row.trained} == PAPER_ROWS
+    assert len(study.seeds) >= 2
+    configs = {key: _compose([*study.common, *row.overrides]) for key, row in study.rows.items()}
+    proposed = configs["proposed"]
+    assert proposed.data.source.name == "simulator" and proposed.data.source.seed == 2026
+    assert (proposed.fusion.name, proposed.curriculum.name, proposed.head.name) == ("proposed", "uncertainty", "vehicle")
+    assert proposed.fusion.ego_motion_frame == "local" and proposed.model.loss.uncertainty is True
+    assert configs["early_fusion"].fusion.name == "early"
+    assert configs["no_transformer"].fusion.name == "late"
+    assert configs["global_ego_motion"].fusion.ego_motion_frame == "global"
+    assert configs["no_uncertainty"].model.loss.uncertainty is False
+    assert configs["no_curriculum"].curriculum.name == "none"
+    assert configs["weight_curriculum"].curriculum.name == "weight"
+    assert configs["multiclass"].head.name == "multiclass"
+    assert study.rows["zero_motion"].evaluate == "proposed"
+    assert configs["zero_motion"].evaluation.forecast == "zero_motion"
+    # Each ablation changes one thing: every other row composes to the proposed config but for its own change.
+    base = OmegaConf.to_container(proposed, resolve=False)
+    for key, cfg in configs.items():
+        differing = {k for k, v in OmegaConf.to_container(cfg, resolve=False).items() if v != base[k]}
+        assert len(differing) <= 1, (key, differing)
+
+
+def test_simbench_splits_are_disjoint_scenes_with_a_fixed_seed():
+    from lfplatform.sources.simulator import scene_seed
+
+    cfg = _compose(["data=simbench"])
+    counts = cfg.data.source.num_scenes
+    seeds = [scene_seed(cfg.data.source.seed, split, i) for split in ("train", "val", "test") for i in range(counts[split])]
+    assert len(set(seeds)) == len(seeds) == counts.train + counts.val + counts.test
+    assert cfg.data.sensor == "small256"
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "study.yaml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("rows: {a: {label: A}}\ntables: [{title: T, rows: [b], classes: [vehicle]}]\n", "unknown row 'b'"),
+        ("rows: {a: {label: A}, z: {evaluate: y}}\n", "evaluates 'y', which is not a trained row"),
+        ("seeds: []\nrows: {a: {}}\n", "seeds must be a non-empty list"),
+        ("rows: {a: {label: A, override: [x]}}\n", "may have label, overrides and evaluate"),
+        ("rows: {a: {}}\nsteps: 3\n", "unknown keys ['steps']"),
+        ("rows: {'a/b': {}}\n", "must be letters, digits"),
+    ],
+)
+def test_bad_study_files_name_the_problem(tmp_path, text, message):
+    with pytest.raises(StudyDefinitionError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        load_study(str(_write(tmp_path, text)))
+
+
+def test_unknown_study_lists_the_shipped_ones():
+    with pytest.raises(StudyDefinitionError, match="available: simbench, simbench-full"):
+        load_study("nope")
+
+
+def test_zero_motion_holds_the_t0_box_and_scores_the_ground_truth_motion():
+    steps = 7
+    times = torch.arange(steps, dtype=torch.float32) * 0.5
+    start = torch.tensor([[10.0, 5.0]])
+    velocity = torch.tensor([[2.0, -1.0]])
+    trajectory = start.unsqueeze(1) + velocity.unsqueeze(1) * times.view(1, steps, 1)  # (1, T+1, 2)
+    box = torch.tensor([[10.0, 5.0, 4.0, 2.0, 0.3]])
+    frame = {"boxes": box, "scores": torch.tensor([0.9]), "labels": torch.tensor([1]), "trajectory": trajectory,
+             "yaw": torch.linspace(0.3, 0.9, steps).view(1, steps), "scale": torch.ones(1, steps, 2)}
+    held = hold_still(frame)
+    assert torch.equal(held["trajectory"], start.unsqueeze(1).expand(1, steps, 2))
+    assert torch.allclose(held["yaw"], torch.full((1, steps), 0.3))
+    assert frame["trajectory"] is trajectory and not torch.equal(frame["trajectory"], held["trajectory"])
+    assert apply_forecast([frame], "model")[0] is frame
+    with pytest.raises(ValueError, match="evaluation.forecast must be one of model, zero_motion"):
+        apply_forecast([frame], "constant_velocity")
+
+    metric = ForecastL2AtRecall(recall=1.0, times=(0.0, 1.0, 3.0))
+    target = {"boxes": box, "labels": torch.tensor([1]), "trajectory": trajectory, "valid": torch.ones(1, steps, dtype=torch.bool)}
+    metric.update([held], [target])
+    result = metric.compute()
+    speed = math.hypot(2.0, -1.0)
+    for t in (0.0, 1.0, 3.0):
+        assert result[f"vehicle/l2@{t}s"].item() == pytest.approx(speed * t, abs=1e-5)
+
+
+# ------------------------------------------------------------------------------------------------ report
+
+STUDY_TEXT = """\
+name: fake
+seeds: [0, 1, 2]
+rows:
+  good: {label: Good}
+  bad: {label: Bad}
+  ref: {label: Reference, evaluate: good, overrides: [evaluation.forecast=zero_motion]}
+tables:
+  - {title: Table A, rows: [bad, {good: Good Method}, ref], classes: [vehicle]}
+calibration: [good]
+orderings:
+  - {better: good, worse: bad, metric: vehicle/l2@3.0s}
+  - {better: bad, worse: good, metric: vehicle/l2@3.0s}
+  - {better: good, worse: ref, metric: AP/vehicle}
+"""
+
+# (AP, L2 at 0/1/3 s in metres) per row and seed
+FAKE = {
+    "good": {0: (0.50, 0.20, 0.40, 1.00), 1: (0.60, 0.22, 0.42, 1.10), 2: (0.55, 0.18, 0.38, 0.90)},
+    "bad": {0: (0.40, 0.25, 0.50, 1.20), 1: (0.45, 0.24, 0.55, 1.30), 2: (0.50, 0.23, 0.45, 1.40)},
+    "ref": {0: (0.50, 0.20, 0.60, 1.50), 1: (0.70, 0.22, 0.65, 1.60)},
+}
+
+
+def _fake_study(tmp_path: Path):
+    study = load_study(str(_write(tmp_path, STUDY_TEXT)))
+    root = tmp_path / "out"
+    for key, seeds in FAKE.items():
+        for seed, (ap, l0, l1, l3) in seeds.items():
+            metrics = {"AP/vehicle": ap, "vehicle/l2@0.0s": l0, "vehicle/l2@1.0s": l1, "vehicle/l2@3.0s": l3,
+                       "vehicle/recall": 0.8, "model/parameters": 1234.0}
+            test_dir = seed_directory(root, key, seed) / "test"
+            write_results(test_dir, "test", metrics, ["vehicle"])
+            (seed_directory(root, key, seed) / "timing.json").write_text(json.dumps({"fit_seconds": 60.0 * (seed + 1)}))
+            if key == "good":
+                from lfplatform.evaluation.calibration_file import write_calibration
+
+                levels = torch.linspace(0.05, 0.95, 10)
+                write_calibration(test_dir / "calibration_test.json",
+                                  {"expected": levels, "observed": levels.expand(2, 7, 10), "num_samples": torch.full((7,), 5),
+                                   "miscalibration": torch.tensor(0.0)}, 0.5)
+    return study, root
+
+
+def test_report_tables_are_mean_and_sample_std_over_seeds(tmp_path):
+    study, root = _fake_study(tmp_path)
+    results = collect(study, root)
+    assert [e["seed"] for e in results["ref"]] == [0, 1]
+    table = table_markdown(study.tables[0], results, (0.0, 1.0, 3.0))
+    good = np.array(list(FAKE["good"].values()))
+    mean, std = good.mean(0), good.std(0, ddof=1)
+    expected = (f"| Good Method | {100 * mean[0]:.1f} ± {100 * std[0]:.1f} | {100 * mean[1]:.0f} ± {100 * std[1]:.0f} | "
+                f"{100 * mean[2]:.0f} ± {100 * std[2]:.0f} | {100 * mean[3]:.0f} ± {100 * std[3]:.0f} | 3 |")
+    assert expected in table
+    lines = table.splitlines()
+    assert [line.split("|")[1].strip() for line in lines[4:]] == ["Bad", "Good Method", "Reference"]
+
+
+def test_ordering_verdicts_pair_seeds(tmp_path):
+    study, root = _fake_study(tmp_path)
+    results = collect(study, root)
+    holds, reversed_claim, mixed = (ordering_verdict(o, results) for o in study.orderings)
+    assert holds[0] == "holds" and "per seed: +20.0, +20.0, +50.0" in holds[1]
+    assert reversed_claim[0] == "does not hold"
+    # AP: good - ref per shared seed = 0.0 and -0.1 -> neither all positive nor all negative
+    assert mixed[0] == "mixed across seeds"
+
+
+def test_report_keeps_text_outside_the_markers_and_writes_the_calibration_png(tmp_path):
+    study, root = _fake_study(tmp_path)
+    target = tmp_path / "docs" / "results.md"
+    target.parent.mkdir()
+    target.write_text(f"# Mine\n\nintro\n\n{BEGIN}\nold numbers\n{END}\n\n## Discussion\nkept\n")
+    write_report(study, root, target, logger="csv")
+    text = target.read_text()
+    assert text.startswith("# Mine\n\nintro\n\n") and text.endswith("## Discussion\nkept\n")
+    assert "old numbers" not in text and "### Table A" in text and "**holds**" in text
+    png = tmp_path / "docs" / "results_calibration_good.png"
+    assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "](results_calibration_good.png)" in text
+    write_report(study, root, target, logger="csv")
+    assert target.read_text() == text
+
+
+def test_report_tables_reach_the_dashboard(tmp_path):
+    study, root = _fake_study(tmp_path)
+    write_report(study, root, tmp_path / "r.md", logger="tensorboard")
+    events = list((root / "report" / "tensorboard").glob("events.out.tfevents.*"))
+    assert events
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    accumulator = EventAccumulator(str(events[0]), size_guidance={"tensors": 0, "images": 0})
+    accumulator.Reload()
+    assert "study_table1/results/text_summary" in accumulator.Tags()["tensors"]
+    assert "study/calibration_good" in accumulator.Tags()["images"]
+
+
+def test_status_states_and_the_lock(tmp_path):
+    study, root = _fake_study(tmp_path)
+    (seed_directory(root, "bad", 2) / "test" / "results_test.json").unlink()
+    assert row_state(root, study.rows["bad"], 2) == "pending"
+    checkpoint = seed_directory(root, "bad", 2) / "fit" / "checkpoints" / "last.ckpt"
+    checkpoint.parent.mkdir(parents=True)
+    checkpoint.write_bytes(b"x")
+    assert row_state(root, study.rows["bad"], 2) == "partial"
+    (checkpoint.parent.parent / "results_val.json").write_text("{}")
+    assert row_state(root, study.rows["bad"], 2) == "trained"
+    assert ("ref", 2, "pending") in study_status(study, root)
+
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        (root / "ablate.lock").write_text(f"{sleeper.pid}\n")
+        with pytest.raises(StudyBusyError, match=f"pid {sleeper.pid}.*kill {sleeper.pid}"):
+            acquire_lock(root)
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    lock = acquire_lock(root)  # the holder is dead: the stale lock is taken over
+    assert lock.read_text().strip() == str(os.getpid())
+    lock.unlink()
+
+
+# ------------------------------------------------------------------------------------------------ end to end
+
+TINY_STUDY = """\
+name: tiny
+seeds: [0]
+common: [{common}, data.sensor=small256, +trainer.limit_test_batches=2, trainer.val_check_interval=2]
+rows:
+  proposed: {{label: Proposed Method}}
+  early_fusion: {{label: Early Fusion, overrides: [+fusion=early]}}
+  zero_motion: {{label: Zero-Motion, evaluate: proposed, overrides: [evaluation.forecast=zero_motion]}}
+tables:
+  - {{title: Fusion, rows: [early_fusion, proposed, zero_motion], classes: [vehicle]}}
+calibration: [proposed]
+orderings:
+  - {{better: proposed, worse: zero_motion, metric: vehicle/l2@3.0s}}
+"""
+
+
+@pytest.mark.slow
+def test_ablate_runs_resumes_and_skips_finished_rows(tmp_path, dataset_cache):
+    common = ", ".join(o for o in TINY_RUN if not o.startswith("trainer.val_check_interval"))
+    study_file = _write(tmp_path, TINY_STUDY.format(common=common))
+    out, report = tmp_path / "study", tmp_path / "results.md"
+    args = ["ablate", "--study", str(study_file), "--output", str(out), "--report-to", str(report)]
+
+    started = run_cli([*args, "--background"], tmp_path, dataset_cache)
+    assert started.returncode == 0, started.stderr
+    assert "started in the background (pid " in started.stdout
+    deadline = time.time() + 300
+    while time.time() < deadline and not report.is_file():
+        time.sleep(1)
+    while time.time() < deadline and (out / "ablate.lock").exists():
+        time.sleep(1)
+    log = (out / "ablate.log").read_text()
+    assert "[3/3] zero_motion/seed0: done" in log, log
+
+    text = report.read_text()
+    assert "| Early Fusion |" in text and "| Proposed Method |" in text and "| Zero-Motion |" in text
+    assert (tmp_path / "results_calibration_proposed.png").is_file()
+    provenance = json.loads((out / "study.json").read_text())
+    assert provenance["invocations"][-1]["command"][:2] == ["lfplatform", "ablate"]
+    zero = json.loads((seed_directory(out, "zero_motion", 0) / "test" / "results_test.json").read_text())["metrics"]
+    model = json.loads((seed_directory(out, "proposed", 0) / "test" / "results_test.json").read_text())["metrics"]
+    assert zero["AP/vehicle"] == model["AP/vehicle"]  # same detector, same boxes at t = 0
+
+    # A fit that stopped after its checkpoint resumes from it; finished runs are skipped.
+    fit_dir = seed_directory(out, "early_fusion", 0) / "fit"
+    (fit_dir / "results_val.json").unlink()
+    (seed_directory(out, "early_fusion", 0) / "test" / "results_test.json").unlink()
+    proposed_log = seed_directory(out, "proposed", 0) / "fit.log"
+    before = proposed_log.stat().st_mtime_ns
+    rerun = run_cli(args, tmp_path, dataset_cache)
+    assert rerun.returncode == 0, rerun.stdout + rerun.stderr
+    assert "proposed/seed0: done, skipped" in rerun.stdout and "early_fusion/seed0: resuming" in rerun.stdout
+    assert f"ckpt_path={fit_dir / 'checkpoints' / 'last.ckpt'}" in (fit_dir.parent / "fit.log").read_text()
+    assert proposed_log.stat().st_mtime_ns == before
+    assert (seed_directory(out, "early_fusion", 0) / "test" / "results_test.json").is_file()
+
+
+def test_ablate_rejects_bad_options_in_one_line(tmp_path, dataset_cache):
+    for args, message in [
+        (["ablate", "--study", "nope"], "unknown study 'nope'"),
+        (["ablate", "--seeds", "7"], "--seeds: [7] not in the study"),
+        (["ablate", "--rows", "zero_motion"], "'zero_motion' tests the checkpoint of 'proposed'; include it too"),
+    ]:
+        result = run_cli(args + ["--output", str(tmp_path / "o")], tmp_path, dataset_cache)
+        assert result.returncode == 2
+        assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+        assert result.stderr.startswith("lfplatform ablate: error: ") and message in result.stderr
+
+
+def test_unknown_forecast_is_a_one_line_error(tmp_path, dataset_cache):
+    result = run_cli(["test", "evaluation.forecast=constant_velocity", "ckpt_path=none.ckpt", *TINY_RUN], tmp_path, dataset_cache)
+    assert result.returncode == 2
+    assert result.stderr.strip() == (
+        "lfplatform test: error: evaluation.forecast=constant_velocity is not a forecast; use one of model, zero_motion"
+    )
