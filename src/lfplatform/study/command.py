@@ -55,7 +55,7 @@ def _logger_choice(study_common: tuple[str, ...], overrides: list[str]) -> str:
 
 def main(argv: list[str]) -> int:
     from lfplatform.study.report import write_report
-    from lfplatform.study.runner import StudyBusyError, run_study, start_in_background, study_status
+    from lfplatform.study.runner import StudyBusyError, lock_holder, run_study, start_in_background, study_status
 
     args = parser().parse_args(argv)
     try:
@@ -69,6 +69,9 @@ def main(argv: list[str]) -> int:
         root = (args.output or Path("outputs") / "study" / study.name).resolve()
         report = (args.report_to or root / "results.md").resolve()
         if args.status:
+            holder = lock_holder(root)
+            print(f"runner pid {holder} is working on {root} (log {root / 'ablate.log'})" if holder
+                  else f"no runner is working on {root}")
             for key, seed, state in study_status(study, root):
                 print(f"{key}/seed{seed}: {state}")
             return 0

@@ -230,6 +230,10 @@ def report_markdown(study: Study, root: Path, results, times: Sequence[float], i
             f"- Common overrides: `{' '.join(study.common)}`",
             "",
         ]
+    fit_total = sum(e["timing"].get("fit_seconds", 0.0) for entries in results.values() for e in entries)
+    test_total = sum(e["timing"].get("test_seconds", 0.0) for entries in results.values() for e in entries)
+    parts += [f"Compute of the finished runs: {fit_total / 60:.1f} min of training (data generation included) and "
+              f"{test_total / 60:.1f} min of testing, {(fit_total + test_total) / 60:.1f} min in all.", ""]
     parts += [table_markdown(table, results, times) for table in study.tables]
     parts.append(details_markdown(study, results))
     if study.orderings:

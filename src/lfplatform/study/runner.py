@@ -90,6 +90,15 @@ def _alive(pid: int) -> bool:
     return True
 
 
+def lock_holder(root: Path) -> int | None:
+    """The pid of the live runner working on ``root``, if any."""
+    try:
+        pid = int((root / "ablate.lock").read_text().strip() or 0)
+    except (OSError, ValueError):
+        return None
+    return pid if pid and _alive(pid) else None
+
+
 def acquire_lock(root: Path) -> Path:
     """Create ``root/ablate.lock`` holding this pid; a lock left by a dead process is taken over."""
     root.mkdir(parents=True, exist_ok=True)
@@ -98,11 +107,8 @@ def acquire_lock(root: Path) -> Path:
         try:
             descriptor = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
         except FileExistsError:
-            try:
-                pid = int(lock.read_text().strip() or 0)
-            except (OSError, ValueError):
-                pid = 0
-            if pid and pid != os.getpid() and _alive(pid):
+            pid = lock_holder(root)
+            if pid and pid != os.getpid():
                 raise StudyBusyError(
                     f"another `lfplatform ablate` (pid {pid}) is working on {root}; wait for it, or stop it with "
                     f"`kill {pid}` and rerun to resume"
