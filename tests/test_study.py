@@ -24,7 +24,7 @@ from lfplatform.evaluation.tables import write_results
 from lfplatform.metrics import ForecastL2AtRecall
 from lfplatform.study.definition import StudyDefinitionError, load_study
 from lfplatform.study.report import BEGIN, END, collect, ordering_verdict, table_markdown, write_report
-from lfplatform.study.runner import StudyBusyError, acquire_lock, row_state, seed_directory, study_status
+from lfplatform.study.runner import StudyBusyError, StudyLock, lock_holder, row_state, seed_directory, study_status
 
 from conftest import LFPLATFORM, TINY_RUN, run_cli
 
@@ -92,6 +92,10 @@ def _write(tmp_path: Path, text: str) -> Path:
         ("rows: {a: {label: A, override: [x]}}\n", "may have label, overrides and evaluate"),
         ("rows: {a: {}}\nsteps: 3\n", "unknown keys ['steps']"),
         ("rows: {'a/b': {}}\n", "must be letters, digits"),
+        ("seeds: [0, 0]\nrows: {a: {}}\n", "distinct integers"),
+        ("rows: {a: {}, b: {}}\norderings: [{better: a, worse: b, metric: vehicle/l2@3s}]\n", "is not AP/<class> or"),
+        ("rows: {a: {}, z: {evaluate: [a]}}\n", "evaluate names one trained row"),
+        ("rows: {a: {}}\ntables: [{title: T, rows: [{a: A, b: B}]}]\n", "a table row is a row key or"),
     ],
 )
 def test_bad_study_files_name_the_problem(tmp_path, text, message):
@@ -146,12 +150,13 @@ orderings:
   - {better: good, worse: bad, metric: vehicle/l2@3.0s}
   - {better: bad, worse: good, metric: vehicle/l2@3.0s}
   - {better: good, worse: ref, metric: AP/vehicle}
+  - {better: good, worse: bad, metric: AP/vehicle}
 """
 
 # (AP, L2 at 0/1/3 s in metres) per row and seed
 FAKE = {
     "good": {0: (0.50, 0.20, 0.40, 1.00), 1: (0.60, 0.22, 0.42, 1.10), 2: (0.55, 0.18, 0.38, 0.90)},
-    "bad": {0: (0.40, 0.25, 0.50, 1.20), 1: (0.45, 0.24, 0.55, 1.30), 2: (0.50, 0.23, 0.45, 1.40)},
+    "bad": {0: (0.40, 0.25, 0.50, 1.20), 1: (0.45, 0.24, 0.55, 1.30), 2: (0.60, 0.23, 0.45, 1.40)},
     "ref": {0: (0.50, 0.20, 0.60, 1.50), 1: (0.70, 0.22, 0.65, 1.60)},
 }
 
@@ -193,10 +198,12 @@ def test_report_tables_are_mean_and_sample_std_over_seeds(tmp_path):
 def test_ordering_verdicts_pair_seeds(tmp_path):
     study, root = _fake_study(tmp_path)
     results = collect(study, root)
-    holds, reversed_claim, mixed = (ordering_verdict(o, results) for o in study.orderings)
+    holds, reversed_claim, tie_and_loss, mixed = (ordering_verdict(o, results) for o in study.orderings)
     assert holds[0] == "holds" and "per seed: +20.0, +20.0, +50.0" in holds[1]
     assert reversed_claim[0] == "does not hold"
-    # AP: good - ref per shared seed = 0.0 and -0.1 -> neither all positive nor all negative
+    # AP good - ref on the shared seeds: 0.0 and -0.1: no seed supports the claim
+    assert tie_and_loss[0] == "does not hold" and "per seed: +0.0, -10.0" in tie_and_loss[1]
+    # AP good - bad: +10, +15, -5 points
     assert mixed[0] == "mixed across seeds"
 
 
@@ -205,7 +212,7 @@ def test_report_keeps_text_outside_the_markers_and_writes_the_calibration_png(tm
     target = tmp_path / "docs" / "results.md"
     target.parent.mkdir()
     target.write_text(f"# Mine\n\nintro\n\n{BEGIN}\nold numbers\n{END}\n\n## Discussion\nkept\n")
-    write_report(study, root, target, logger="csv")
+    assert write_report(study, root, target, logger="csv") == (target, 0)
     text = target.read_text()
     assert text.startswith("# Mine\n\nintro\n\n") and text.endswith("## Discussion\nkept\n")
     assert "old numbers" not in text and "### Table A" in text and "**holds**" in text
@@ -218,7 +225,7 @@ def test_report_keeps_text_outside_the_markers_and_writes_the_calibration_png(tm
 
 def test_report_tables_reach_the_dashboard(tmp_path):
     study, root = _fake_study(tmp_path)
-    write_report(study, root, tmp_path / "r.md", logger="tensorboard")
+    assert write_report(study, root, tmp_path / "r.md", logger="tensorboard")[1] == 1
     events = list((root / "report" / "tensorboard").glob("events.out.tfevents.*"))
     assert events
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -241,17 +248,93 @@ def test_status_states_and_the_lock(tmp_path):
     assert row_state(root, study.rows["bad"], 2) == "trained"
     assert ("ref", 2, "pending") in study_status(study, root)
 
-    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    holder_code = (
+        "import fcntl, os, sys, time\n"
+        "fd = os.open(sys.argv[1], os.O_CREAT | os.O_RDWR); fcntl.flock(fd, fcntl.LOCK_EX)\n"
+        "os.write(fd, b'4242\\n'); print('locked', flush=True); time.sleep(60)\n"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", holder_code, str(root / "ablate.lock")], stdout=subprocess.PIPE, text=True)
     try:
-        (root / "ablate.lock").write_text(f"{sleeper.pid}\n")
-        with pytest.raises(StudyBusyError, match=f"pid {sleeper.pid}.*kill {sleeper.pid}"):
-            acquire_lock(root)
+        assert holder.stdout.readline().strip() == "locked"
+        assert lock_holder(root) == 4242
+        with pytest.raises(StudyBusyError, match=r"another `lfplatform ablate` \(pid 4242\) or a run it started"):
+            StudyLock(root)
     finally:
-        sleeper.kill()
-        sleeper.wait()
-    lock = acquire_lock(root)  # the holder is dead: the stale lock is taken over
-    assert lock.read_text().strip() == str(os.getpid())
-    lock.unlink()
+        holder.kill()
+        holder.wait()
+    assert lock_holder(root) is None  # the holder died: the kernel released its lock
+    lock = StudyLock(root)
+    with pytest.raises(StudyBusyError, match=f"pid {os.getpid()}"):
+        StudyLock(root)  # flock is per open file: a second lock fails even within one process
+    lock.release()
+    assert lock_holder(root) is None
+
+
+STUB_CLI = """\
+import json, os, sys
+from pathlib import Path
+command, arguments = sys.argv[1], sys.argv[2:]
+run_dir = Path(next(a.split("=", 1)[1] for a in arguments if a.startswith("hydra.run.dir=")))
+print("args:", " ".join(arguments))
+if command == "fit":
+    (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+    (run_dir / "checkpoints" / "last.ckpt").write_text("weights")
+    if (run_dir.parent.parent.name in os.environ.get("STUB_FAIL_FIT", "").split(",")):
+        sys.exit(1)
+    (run_dir / "results_val.json").write_text(json.dumps({"metrics": {}}))
+else:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    forecast = "zero" if "evaluation.forecast=zero_motion" in arguments else "model"
+    (run_dir / "results_test.json").write_text(json.dumps({"metrics": {"AP/vehicle": 0.5, "forecast": forecast}}))
+"""
+
+RUNNER_STUDY = """\
+name: stub
+seeds: [0, 1]
+common: [data=simbench]
+rows:
+  a: {label: A}
+  b: {label: B, overrides: [+fusion=early]}
+  z: {label: Z, evaluate: b, overrides: [evaluation.forecast=zero_motion]}
+"""
+
+
+def test_runner_skips_finished_steps_resumes_fits_and_gates_evaluation_rows(tmp_path, monkeypatch):
+    from lfplatform.study import runner
+
+    stub = tmp_path / "stub_cli.py"
+    stub.write_text(STUB_CLI)
+    monkeypatch.setattr(runner, "PYTHON_CLI", [sys.executable, str(stub)])
+    study = load_study(str(_write(tmp_path, RUNNER_STUDY)))
+    root = tmp_path / "out"
+    messages: list[str] = []
+
+    monkeypatch.setenv("STUB_FAIL_FIT", "b")
+    failures = runner.run_study(study, root, ["logger=csv"], seeds=[0], echo=messages.append)
+    assert [f.split(" (")[0] for f in failures] == ["b/seed0 fit", "z/seed0 test"]
+    assert "the fit of b/seed0 has not finished" in failures[1]
+    assert messages[:2] == [f"[1/3] a/seed0: training (log {root / 'a' / 'seed0' / 'fit.log'})",
+                            f"[1/3] a/seed0: testing (log {root / 'a' / 'seed0' / 'test.log'})"]
+    assert row_state(root, study.rows["a"], 0) == "done" and row_state(root, study.rows["b"], 0) == "partial"
+    assert not (seed_directory(root, "z", 0) / "test.log").exists()
+
+    monkeypatch.setenv("STUB_FAIL_FIT", "")
+    messages.clear()
+    assert runner.run_study(study, root, ["logger=csv"], seeds=[0], echo=messages.append) == []
+    assert messages[0] == "[1/3] a/seed0: done, skipped"
+    assert messages[1].startswith("[2/3] b/seed0: resuming")
+    fit_log = (seed_directory(root, "b", 0) / "fit.log").read_text()
+    resumed = fit_log.strip().splitlines()[-1]
+    assert resumed.endswith(f"ckpt_path={seed_directory(root, 'b', 0) / 'fit' / 'checkpoints' / 'last.ckpt'}")
+    assert "+fusion=early logger=csv seed=0" in resumed
+    # The evaluation row tests b's checkpoint with b's overrides, then its own.
+    test_log = (seed_directory(root, "z", 0) / "test.log").read_text()
+    assert "data=simbench +fusion=early evaluation.forecast=zero_motion logger=csv seed=0" in test_log
+    assert f"ckpt_path={seed_directory(root, 'b', 0) / 'fit' / 'checkpoints' / 'last.ckpt'}" in test_log
+    timing = json.loads((seed_directory(root, "b", 0) / "timing.json").read_text())
+    assert timing["fit_seconds"] > 0 and timing["test_seconds"] > 0
+    assert [state for _, seed, state in study_status(study, root) if seed == 1] == ["pending"] * 3
+    assert lock_holder(root) is None
 
 
 # ------------------------------------------------------------------------------------------------ end to end
@@ -285,7 +368,7 @@ def test_ablate_runs_resumes_and_skips_finished_rows(tmp_path, dataset_cache):
     deadline = time.time() + 300
     while time.time() < deadline and not report.is_file():
         time.sleep(1)
-    while time.time() < deadline and (out / "ablate.lock").exists():
+    while time.time() < deadline and lock_holder(out) is not None:
         time.sleep(1)
     log = (out / "ablate.log").read_text()
     assert "[3/3] zero_motion/seed0: done" in log, log

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
+from lfplatform.cli import _config_dir
+from lfplatform.evaluation.tables import ResultsInputError
 from lfplatform.study.definition import StudyDefinitionError, available_studies, load_study
 
 DESCRIPTION = """\
@@ -75,22 +78,30 @@ def main(argv: list[str]) -> int:
             for key, seed, state in study_status(study, root):
                 print(f"{key}/seed{seed}: {state}")
             return 0
+        logger = _logger_choice(study.common, args.overrides)
+        if not (Path(_config_dir()) / "logger" / f"{logger}.yaml").is_file():
+            raise StudyDefinitionError(f"unknown logger '{logger}'; use logger=wandb, tensorboard or csv")
         if args.background:
-            forwarded = [a for a in argv if a != "--background"]
-            forwarded += [] if args.output else ["--output", str(root)]
-            forwarded += [] if args.report_to else ["--report-to", str(report)]
+            holder = lock_holder(root)
+            if holder is not None:
+                raise StudyBusyError(f"a runner (pid {holder}) is already working on {root}; see `tail -f {root / 'ablate.log'}`")
+            forwarded = ["--output", str(root), "--report-to", str(report)]
+            forwarded += [a for a in argv if a != "--background"]
             pid = start_in_background(forwarded, root)
             print(f"lfplatform ablate: study '{study.name}' started in the background (pid {pid}); "
                   f"follow it with `tail -f {root / 'ablate.log'}`, check it with `lfplatform ablate --status"
                   f"{'' if args.study == 'simbench' else ' --study ' + args.study} --output {root}`")
             return 0
         failures = [] if args.report_only else run_study(study, root, args.overrides, seeds=seeds, rows=rows)
-        path = write_report(study, root, report, logger=_logger_choice(study.common, args.overrides))
-        print(f"report written to {path}", flush=True)
+        path, dashboards = write_report(study, root, report, logger=logger)
+        print(f"report written to {path}; its tables went to {dashboards} dashboard(s) of logger={logger} "
+              f"in {root / 'report'}", flush=True)
         if failures:
             print("lfplatform ablate: error: these runs failed (rerun to retry them): " + "; ".join(failures), file=sys.stderr)
             return 1
         return 0
-    except (StudyDefinitionError, StudyBusyError) as err:
-        print(f"lfplatform ablate: error: {err}", file=sys.stderr)
+    except (StudyDefinitionError, StudyBusyError, ResultsInputError, ValueError, OSError) as err:
+        if os.environ.get("HYDRA_FULL_ERROR") == "1":  # --verbose
+            raise
+        print(f"lfplatform ablate: error: {err}".replace("\n", " "), file=sys.stderr)
         return 2

@@ -19,6 +19,7 @@ A row with ``evaluate: OTHER`` trains nothing: it tests OTHER's checkpoint with 
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ from typing import Any
 import yaml
 
 DEFINITIONS = Path(__file__).resolve().parent / "definitions"
+ORDERING_METRIC = re.compile(r"^(AP/[a-z_]+|[a-z_]+/l2@\d+\.\d+s)$")
 
 
 class StudyDefinitionError(ValueError):
@@ -111,12 +113,14 @@ def _strings(value: Any, what: str, where: str) -> tuple[str, ...]:
 
 
 def _table(entry: Any, rows: dict[str, Row], where: str) -> Table:
-    if not isinstance(entry, dict) or set(entry) - {"title", "rows", "classes"} or "rows" not in entry:
-        raise StudyDefinitionError(f"{where}: each table needs title, rows and classes, got {entry!r}")
+    if not isinstance(entry, dict) or set(entry) - {"title", "rows", "classes"} or not isinstance(entry.get("rows"), list):
+        raise StudyDefinitionError(f"{where}: a table is {{title, rows: [...], classes: [...]}}, got {entry!r}")
     table_rows = []
     for item in entry["rows"]:
-        key, label = (next(iter(item.items())) if isinstance(item, dict) and len(item) == 1 else (item, None))
-        if key not in rows:
+        if isinstance(item, dict) and len(item) != 1:
+            raise StudyDefinitionError(f"{where}: a table row is a row key or {{row key: label}}, got {item!r}")
+        key, label = next(iter(item.items())) if isinstance(item, dict) else (item, None)
+        if not isinstance(key, str) or key not in rows:
             raise StudyDefinitionError(f"{where}: table '{entry.get('title')}' names unknown row '{key}'")
         table_rows.append((key, str(label) if label else rows[key].label))
     classes = _strings(entry.get("classes", ["vehicle"]), "classes", where)
@@ -137,8 +141,9 @@ def load_study(name_or_path: str) -> Study:
     if unknown:
         raise StudyDefinitionError(f"{where}: unknown keys {sorted(unknown)}")
     seeds = raw.get("seeds", [0])
-    if not isinstance(seeds, list) or not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds):
-        raise StudyDefinitionError(f"{where}: seeds must be a non-empty list of integers, got {seeds!r}")
+    if (not isinstance(seeds, list) or not seeds or len(set(seeds)) != len(seeds)
+            or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)):
+        raise StudyDefinitionError(f"{where}: seeds must be a non-empty list of distinct integers, got {seeds!r}")
     if not isinstance(raw.get("rows"), dict) or not raw["rows"]:
         raise StudyDefinitionError(f"{where}: rows must map row keys to {{label, overrides, evaluate}}")
     rows: dict[str, Row] = {}
@@ -148,8 +153,11 @@ def load_study(name_or_path: str) -> Study:
             raise StudyDefinitionError(f"{where}: row '{key}' may have label, overrides and evaluate, got {spec!r}")
         if not str(key).replace("_", "").replace("-", "").isalnum():
             raise StudyDefinitionError(f"{where}: row key '{key}' must be letters, digits, '_' or '-' (it names a folder)")
+        evaluate = spec.get("evaluate")
+        if evaluate is not None and not isinstance(evaluate, str):
+            raise StudyDefinitionError(f"{where}: row '{key}': evaluate names one trained row, got {evaluate!r}")
         rows[str(key)] = Row(str(key), str(spec.get("label", key)), _strings(spec.get("overrides"), "overrides", where),
-                             spec.get("evaluate"))
+                             evaluate)
     for row in rows.values():
         if row.evaluate is not None and (row.evaluate not in rows or not rows[row.evaluate].trained):
             raise StudyDefinitionError(f"{where}: row '{row.key}' evaluates '{row.evaluate}', which is not a trained row")
@@ -158,6 +166,10 @@ def load_study(name_or_path: str) -> Study:
     for entry in raw.get("orderings") or []:
         if not isinstance(entry, dict) or set(entry) != {"better", "worse", "metric"}:
             raise StudyDefinitionError(f"{where}: each ordering is {{better, worse, metric}}, got {entry!r}")
+        if not ORDERING_METRIC.match(str(entry["metric"])):
+            raise StudyDefinitionError(
+                f"{where}: ordering metric {entry['metric']!r} is not AP/<class> or <class>/l2@<seconds>s (e.g. vehicle/l2@3.0s)"
+            )
         orderings.append(Ordering(str(entry["better"]), str(entry["worse"]), str(entry["metric"])))
     for key in list(calibration) + [o.better for o in orderings] + [o.worse for o in orderings]:
         if key not in rows:

@@ -126,7 +126,7 @@ def ordering_verdict(ordering: Ordering, results: Mapping[str, Sequence[Mapping[
     mean, std, count = summarize(list(margins))
     if (margins > 0).all():
         verdict = "holds" if count > 1 else "holds (1 seed)"
-    elif (margins < 0).all():
+    elif (margins <= 0).all():
         verdict = "does not hold" if count > 1 else "does not hold (1 seed)"
     else:
         verdict = "mixed across seeds"
@@ -184,7 +184,7 @@ def mean_rows(table: Table, results: Mapping[str, Sequence[Mapping[str, Any]]]) 
 def log_to_dashboard(study: Study, results, root: Path, logger_name: str, times: Sequence[float],
                      images: Mapping[str, Path]) -> int:
     """Log every table (means) and calibration plot to a run ``<root>/report`` of ``logger_name``'s dashboard;
-    returns how many tables a dashboard took."""
+    returns how many tables the dashboards took (0 for logger=csv, which takes none)."""
     import matplotlib.image
     from omegaconf import OmegaConf
 
@@ -210,7 +210,7 @@ def log_to_dashboard(study: Study, results, root: Path, logger_name: str, times:
     return sent
 
 
-def report_markdown(study: Study, root: Path, results, times: Sequence[float], images: Mapping[str, Path],
+def report_markdown(study: Study, results, times: Sequence[float], images: Mapping[str, Path],
                     target: Path, provenance: Mapping[str, Any]) -> str:
     done = sum(len(entries) for entries in results.values())
     total = len(study.rows) * len(study.seeds)
@@ -245,9 +245,13 @@ def report_markdown(study: Study, root: Path, results, times: Sequence[float], i
     return "\n".join(parts) + "\n"
 
 
-def write_report(study: Study, root: Path, target: Path, *, logger: str | None = None) -> Path:
+def write_report(study: Study, root: Path, target: Path, *, logger: str | None = None) -> tuple[Path, int]:
     """Write the generated report into ``target`` (between the markers; a new file gets a heading), the
-    calibration PNGs beside it, and, with ``logger``, the same tables on that dashboard."""
+    calibration PNGs beside it, and, with ``logger``, the same tables on that dashboard.
+
+    Returns:
+        (target, how many dashboard tables were logged).
+    """
     results = collect(study, root)
     times = next((tuple(e["times"]) for entries in results.values() for e in entries if e.get("times")), DEFAULT_TIMES)
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -258,7 +262,7 @@ def write_report(study: Study, root: Path, target: Path, *, logger: str | None =
             images[key] = png
     provenance_path = root / "study.json"
     provenance = json.loads(provenance_path.read_text()) if provenance_path.is_file() else {}
-    block = report_markdown(study, root, results, times, images, target, provenance)
+    block = report_markdown(study, results, times, images, target, provenance)
     existing = target.read_text(encoding="utf-8") if target.is_file() else ""
     if BEGIN in existing and END in existing:
         head, rest = existing.split(BEGIN, 1)
@@ -268,6 +272,5 @@ def write_report(study: Study, root: Path, target: Path, *, logger: str | None =
     else:
         text = f"# Results: study `{study.name}`\n\n" + block
     _atomic_write_text(target, text)
-    if logger:
-        log_to_dashboard(study, results, root, logger, times, images)
-    return target
+    dashboards = log_to_dashboard(study, results, root, logger, times, images) if logger else 0
+    return target, dashboards

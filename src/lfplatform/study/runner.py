@@ -3,7 +3,7 @@
 Layout under the study folder ``root``::
 
     study.json                       every invocation: command, commit, time
-    ablate.lock                      pid of the runner working on this folder (one at a time)
+    ablate.lock                      flock held by the runner and its runs (one writer at a time); its pid
     ablate.log                       output of a --background runner
     <row>/seed<k>/fit/               the training run (checkpoints/, results_val.json when finished)
     <row>/seed<k>/test/              the test run (results_test.json, calibration_test.json when finished)
@@ -17,6 +17,7 @@ stopped early has every row at the first seed before any at the second.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import signal
@@ -27,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
+from lfplatform.evaluation.tables import _atomic_write_text
 from lfplatform.study.definition import Row, Study
 
 PYTHON_CLI = [sys.executable, "-m", "lfplatform.cli"]
@@ -80,45 +82,47 @@ def run_order(study: Study, seeds: Iterable[int] | None = None, rows: Iterable[s
 # ------------------------------------------------------------------------------------------------ the lock
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+class StudyLock:
+    """An exclusive ``flock`` on ``root/ablate.lock``, held by the runner and inherited by the fit and test
+    processes it starts, so that a study folder has one writer even when a runner dies before its child. The
+    file holds the runner's pid, for messages only; the kernel releases the lock when the last holder exits."""
+
+    def __init__(self, root: Path) -> None:
+        root.mkdir(parents=True, exist_ok=True)
+        self.path = root / "ablate.lock"
+        self.descriptor = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
+        try:
+            fcntl.flock(self.descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self.descriptor)
+            pid = lock_holder(root)
+            raise StudyBusyError(
+                f"another `lfplatform ablate`{f' (pid {pid})' if pid else ''} or a run it started is working on "
+                f"{root}; wait for it (`lfplatform ablate --status`), or stop it and rerun to resume"
+            ) from None
+        os.ftruncate(self.descriptor, 0)
+        os.write(self.descriptor, f"{os.getpid()}\n".encode())
+
+    def release(self) -> None:
+        os.close(self.descriptor)
 
 
 def lock_holder(root: Path) -> int | None:
-    """The pid of the live runner working on ``root``, if any."""
-    try:
-        pid = int((root / "ablate.lock").read_text().strip() or 0)
-    except (OSError, ValueError):
+    """The pid written by the runner holding ``root``'s lock (0 if unreadable), or None when nobody holds it."""
+    path = root / "ablate.lock"
+    if not path.is_file():
         return None
-    return pid if pid and _alive(pid) else None
-
-
-def acquire_lock(root: Path) -> Path:
-    """Create ``root/ablate.lock`` holding this pid; a lock left by a dead process is taken over."""
-    root.mkdir(parents=True, exist_ok=True)
-    lock = root / "ablate.lock"
-    for _ in range(2):
+    descriptor = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(descriptor, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
         try:
-            descriptor = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            pid = lock_holder(root)
-            if pid and pid != os.getpid():
-                raise StudyBusyError(
-                    f"another `lfplatform ablate` (pid {pid}) is working on {root}; wait for it, or stop it with "
-                    f"`kill {pid}` and rerun to resume"
-                ) from None
-            lock.unlink(missing_ok=True)
-            continue
-        with os.fdopen(descriptor, "w") as stream:
-            stream.write(f"{os.getpid()}\n")
-        return lock
-    raise StudyBusyError(f"cannot take the lock {lock}; remove it if no `lfplatform ablate` is running")
+            return int(path.read_text().strip() or 0)
+        except (OSError, ValueError):
+            return 0
+    finally:
+        os.close(descriptor)
+    return None
 
 
 # ------------------------------------------------------------------------------------------------ provenance
@@ -162,29 +166,35 @@ def record_invocation(root: Path, study: Study, command: list[str]) -> None:
 
 def _add_timing(directory: Path, stage: str, seconds: float) -> None:
     path = directory / "timing.json"
-    timing = json.loads(path.read_text()) if path.is_file() else {}
+    try:
+        timing = json.loads(path.read_text()) if path.is_file() else {}
+    except json.JSONDecodeError:
+        timing = {}
     timing[f"{stage}_seconds"] = timing.get(f"{stage}_seconds", 0.0) + seconds
-    path.write_text(json.dumps(timing, indent=2) + "\n")
+    _atomic_write_text(path, json.dumps(timing, indent=2) + "\n")
 
 
-def _run_step(arguments: list[str], log_path: Path) -> tuple[int, float]:
-    """Run one lfplatform command, its output appended to ``log_path``; stopped with this process."""
+def _run_step(arguments: list[str], directory: Path, stage: str, lock: StudyLock) -> int:
+    """Run one lfplatform command with its output appended to ``<directory>/<stage>.log`` and its wall time
+    added to ``timing.json`` (also when this runner is stopped, which stops the command too)."""
     started = time.perf_counter()
-    with open(log_path, "a", encoding="utf-8") as log:
-        log.write(f"\n$ lfplatform {' '.join(arguments)}\n")
-        log.flush()
-        child = subprocess.Popen(PYTHON_CLI + arguments, stdout=log, stderr=subprocess.STDOUT,
-                                 stdin=subprocess.DEVNULL)
-        try:
-            code = child.wait()
-        finally:
-            if child.poll() is None:
-                child.terminate()
-                try:
-                    child.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    child.kill()
-    return code, time.perf_counter() - started
+    try:
+        with open(directory / f"{stage}.log", "a", encoding="utf-8") as log:
+            log.write(f"\n$ lfplatform {' '.join(arguments)}\n")
+            log.flush()
+            child = subprocess.Popen(PYTHON_CLI + arguments, stdout=log, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, pass_fds=(lock.descriptor,))
+            try:
+                return child.wait()
+            finally:
+                if child.poll() is None:
+                    child.terminate()
+                    try:
+                        child.wait(timeout=30)
+                    except subprocess.TimeoutExpired:
+                        child.kill()
+    finally:
+        _add_timing(directory, stage, time.perf_counter() - started)
 
 
 def fit_arguments(study: Study, row: Row, seed: int, root: Path, extra: list[str]) -> list[str]:
@@ -198,7 +208,8 @@ def fit_arguments(study: Study, row: Row, seed: int, root: Path, extra: list[str
 
 def test_arguments(study: Study, row: Row, seed: int, root: Path, extra: list[str]) -> list[str]:
     directory = seed_directory(root, row.key, seed) / "test"
-    return ["test", *study.common, *row.overrides, *extra, f"seed={seed}", f"hydra.run.dir={directory}",
+    trained = study.rows[row.evaluate].overrides if row.evaluate else ()
+    return ["test", *study.common, *trained, *row.overrides, *extra, f"seed={seed}", f"hydra.run.dir={directory}",
             f"ckpt_path={checkpoint_of(root, row, seed)}"]
 
 
@@ -211,49 +222,52 @@ def run_study(
     rows: Iterable[str] | None = None,
     echo: Callable[[str], None] = print,
 ) -> list[str]:
-    """Fit and test every (seed, row) not finished yet; returns the failed runs as "row/seed<k> (log)".
+    """Fit and test every (seed, row) not finished yet; returns the failed runs as "row/seed<k> ... (log)".
 
-    A failed fit leaves its row's test (and the rows that evaluate it) for a later rerun; the other rows go on.
+    A failed fit leaves its row's test, and the rows that evaluate its checkpoint, for a later rerun; the other
+    rows go on.
     """
     extra = list(extra or [])
     failures: list[str] = []
-    lock = acquire_lock(root)
+    lock = StudyLock(root)
     previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         record_invocation(root, study, ["lfplatform", *sys.argv[1:]])
         plan = run_order(study, seeds, rows)
         for number, (seed, key) in enumerate(plan, start=1):
-            row = study.rows[key]
+            row, name = study.rows[key], f"{key}/seed{seed}"
             directory = seed_directory(root, key, seed)
             directory.mkdir(parents=True, exist_ok=True)
-            name = f"{key}/seed{seed}"
+
+            def say(message: str) -> None:
+                echo(f"[{number}/{len(plan)}] {name}: {message}")
+
             if test_finished(root, key, seed):
-                echo(f"[{number}/{len(plan)}] {name}: done, skipped")
+                say("done, skipped")
                 continue
             if row.trained and not fit_finished(root, key, seed):
                 resuming = (directory / "fit" / "checkpoints" / "last.ckpt").is_file()
-                echo(f"[{number}/{len(plan)}] {name}: {'resuming' if resuming else 'training'} (log {directory / 'fit.log'})")
-                code, seconds = _run_step(fit_arguments(study, row, seed, root, extra), directory / "fit.log")
-                _add_timing(directory, "fit", seconds)
+                say(f"{'resuming' if resuming else 'training'} (log {directory / 'fit.log'})")
+                code = _run_step(fit_arguments(study, row, seed, root, extra), directory, "fit", lock)
                 if code != 0 or not fit_finished(root, key, seed):
                     failures.append(f"{name} fit (exit {code}, see {directory / 'fit.log'})")
-                    echo(f"[{number}/{len(plan)}] {name}: fit FAILED (exit {code}); see {directory / 'fit.log'}")
+                    say(f"fit FAILED (exit {code}); see {directory / 'fit.log'}")
                     continue
-            if not checkpoint_of(root, row, seed).is_file():
-                failures.append(f"{name} test (no checkpoint {checkpoint_of(root, row, seed)})")
-                echo(f"[{number}/{len(plan)}] {name}: no checkpoint to test ({checkpoint_of(root, row, seed)})")
+            trained_row = row.evaluate or key
+            if not fit_finished(root, trained_row, seed):
+                failures.append(f"{name} test (the fit of {trained_row}/seed{seed} has not finished)")
+                say(f"not tested: the fit of {trained_row}/seed{seed} has not finished")
                 continue
-            echo(f"[{number}/{len(plan)}] {name}: testing (log {directory / 'test.log'})")
-            code, seconds = _run_step(test_arguments(study, row, seed, root, extra), directory / "test.log")
-            _add_timing(directory, "test", seconds)
+            say(f"testing (log {directory / 'test.log'})")
+            code = _run_step(test_arguments(study, row, seed, root, extra), directory, "test", lock)
             if code != 0 or not test_finished(root, key, seed):
                 failures.append(f"{name} test (exit {code}, see {directory / 'test.log'})")
-                echo(f"[{number}/{len(plan)}] {name}: test FAILED (exit {code}); see {directory / 'test.log'}")
+                say(f"test FAILED (exit {code}); see {directory / 'test.log'}")
             else:
-                echo(f"[{number}/{len(plan)}] {name}: done in {seconds:.0f} s of testing")
+                say("done")
     finally:
         signal.signal(signal.SIGTERM, previous)
-        lock.unlink(missing_ok=True)
+        lock.release()
     return failures
 
 

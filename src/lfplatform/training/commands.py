@@ -177,8 +177,8 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
 
 
 def report_results(cfg: DictConfig, trainer: L.Trainer, module, stage: str, run_dir: Path) -> None:
-    """Save every metric (metrics_<stage>.json), the calibration curves (calibration_<stage>.json), the paper-style table (results_<stage>.md / .json), log the
-    table to the dashboard and print it with the run directory."""
+    """Save every metric (metrics_<stage>.json) and the calibration curves (calibration_<stage>.json), log the
+    paper-style table to the dashboard, write it (results_<stage>.md / .json) and print it with the run directory."""
     from lfplatform.evaluation.calibration_file import write_calibration
     from lfplatform.evaluation.tables import log_results_table, results_markdown, write_results
 
@@ -187,9 +187,10 @@ def report_results(cfg: DictConfig, trainer: L.Trainer, module, stage: str, run_
     iou = {name: float(cfg.evaluation.ap_iou.get(name, 0.5)) for name in classes}
     metrics = module.last_metrics
     (run_dir / f"metrics_{stage}.json").write_text(json.dumps(metrics, indent=2, sort_keys=True, allow_nan=True))
-    write_results(run_dir, stage, metrics, classes, times, iou_thresholds=iou)
     write_calibration(run_dir / f"calibration_{stage}.json", module.last_calibration, module.future_interval)
     log_results_table(trainer.loggers, stage, metrics, classes, times, step=trainer.global_step, iou_thresholds=iou)
+    # Last: `lfplatform ablate` takes an existing results_<stage>.json as "this step finished".
+    write_results(run_dir, stage, metrics, classes, times, iou_thresholds=iou)
     print(results_markdown(metrics, classes, times, stage=stage, iou_thresholds=iou), flush=True)
     print(f"run directory: {run_dir.resolve()}", flush=True)
 
@@ -221,6 +222,8 @@ def run(command: str, cfg: DictConfig) -> None:
         trainer.fit(module, datamodule=datamodule, ckpt_path=str(checkpoint) if checkpoint else None)
         if module.last_metrics_step != trainer.global_step:  # no validation ran at the final step
             trainer.validate(module, datamodule=datamodule, verbose=False)
+        # ModelCheckpoint writes last.ckpt at validations only; make it the final weights whatever the interval.
+        trainer.save_checkpoint(str(run_dir / "checkpoints" / "last.ckpt"))
         print(f"rank {trainer.global_rank}: training finished at global step {trainer.global_step}", flush=True)
         stage = "val"
     elif command in ("validate", "test"):
