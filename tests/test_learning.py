@@ -76,3 +76,16 @@ def test_small_model_overfits_one_sample(fusion, one_sample_batch):
     ap = BEVAveragePrecision(iou_threshold={"vehicle": 0.7}, classes=("vehicle",))
     ap.update(detections, [target])
     assert float(ap.compute()["vehicle"]) == pytest.approx(1.0)
+
+    # The decoded forecasts follow the motion: on the moving vehicles they beat holding the t = 0 box still.
+    from lfplatform.geometry.iou import bev_iou
+
+    frame = detections[0]
+    best, match = bev_iou(frame["boxes"], target["boxes"]).max(dim=1)
+    future = batch.boxes[0, keep][match[best >= 0.7], -1, :2]
+    predicted = frame["trajectory"][best >= 0.7]
+    moving = (future - predicted[:, 0]).norm(dim=-1) > 1.0
+    assert int(moving.sum()) >= 2, "the sample needs moving vehicles"
+    model_error = (predicted[moving, -1] - future[moving]).norm(dim=-1).mean()
+    zero_motion_error = (predicted[moving, 0] - future[moving]).norm(dim=-1).mean()
+    assert model_error < 0.25 * zero_motion_error, (float(model_error), float(zero_motion_error))
