@@ -44,3 +44,8 @@ def test_wheel_install_runs_from_another_directory(tmp_path, dataset_cache):
                              "trainer.val_check_interval=2"], cwd=workdir, env=env, capture_output=True, text=True)
     assert result.returncode == 0, (result.stdout + result.stderr)[-4000:]
     assert list((workdir / "outputs").glob("*/checkpoints/last.ckpt"))
+    # The shipped study definitions are in the wheel too.
+    status = subprocess.run([str(venv / "bin" / "lfplatform"), "ablate", "--status"], cwd=workdir, env=env,
+                            capture_output=True, text=True)
+    assert status.returncode == 0, status.stderr
+    assert "proposed/seed0: pending" in status.stdout and "zero_motion/seed1: pending" in status.stdout

@@ -26,7 +26,7 @@ from lfplatform.study.definition import StudyDefinitionError, load_study
 from lfplatform.study.report import BEGIN, END, collect, ordering_verdict, table_markdown, write_report
 from lfplatform.study.runner import StudyBusyError, StudyLock, lock_holder, row_state, seed_directory, study_status
 
-from conftest import LFPLATFORM, TINY_RUN, run_cli
+from conftest import TINY_RUN, run_cli
 
 PAPER_ROWS = {
     "Early Fusion", "No Transformer Network", "Global Ego-Motion Feature", "Proposed Method", "No Uncertainty",
