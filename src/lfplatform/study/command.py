@@ -73,8 +73,8 @@ def main(argv: list[str]) -> int:
         report = (args.report_to or root / "results.md").resolve()
         if args.status:
             holder = lock_holder(root)
-            print(f"runner pid {holder} is working on {root} (log {root / 'ablate.log'})" if holder
-                  else f"no runner is working on {root}")
+            print(f"runner pid {holder or '?'} is working on {root} (log {root / 'ablate.log'})"
+                  if holder is not None else f"no runner is working on {root}")
             for key, seed, state in study_status(study, root):
                 print(f"{key}/seed{seed}: {state}")
             return 0
