@@ -58,7 +58,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import secrets
 import struct
 import zlib
 from dataclasses import dataclass
@@ -89,6 +88,7 @@ from mcap_protobuf.decoder import DecoderFactory as ProtobufDecoderFactory
 from mcap_protobuf.schema import register_schema as register_protobuf_schema
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
+from lfplatform.atomic_files import atomic_open
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import CLASS_NAMES, BoxLabels, Scene, Sweep
 
@@ -521,17 +521,8 @@ def write_scene(scene: Scene, path: str | os.PathLike, *, topics: McapTopics | N
     if not path.parent.is_dir():
         raise ValueError(f"cannot write {path}: directory {path.parent} does not exist; create it first")
     stamps = _validate_scene(scene)
-    temporary = path.parent / f".{path.name}.{secrets.token_hex(6)}.partial"
-    descriptor = os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(descriptor, "wb") as stream:
-            _write_log(scene, stream, topics, stamps, _COMPRESSIONS[compression], chunk_size)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
+    with atomic_open(path, binary=True) as stream:
+        _write_log(scene, stream, topics, stamps, _COMPRESSIONS[compression], chunk_size)
     return path
 
 

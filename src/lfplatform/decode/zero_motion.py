@@ -22,11 +22,16 @@ def hold_still(frame: dict[str, Any]) -> dict[str, Any]:
     return held
 
 
-def apply_forecast(frames: list[dict[str, Any]], forecast: str) -> list[dict[str, Any]]:
-    """``model``: the frames as decoded; ``zero_motion``: :func:`hold_still` on each."""
+def check_forecast(forecast: str) -> str:
+    """``forecast`` if it is one of :data:`FORECASTS`, else a ValueError naming the choices."""
     if forecast not in FORECASTS:
         raise ValueError(f"evaluation.forecast must be one of {', '.join(FORECASTS)}, got {forecast!r}")
-    return frames if forecast == "model" else [hold_still(frame) for frame in frames]
+    return forecast
 
 
-__all__ = ["FORECASTS", "apply_forecast", "hold_still"]
+def apply_forecast(frames: list[dict[str, Any]], forecast: str) -> list[dict[str, Any]]:
+    """``model``: the frames as decoded; ``zero_motion``: :func:`hold_still` on each."""
+    return frames if check_forecast(forecast) == "model" else [hold_still(frame) for frame in frames]
+
+
+__all__ = ["FORECASTS", "apply_forecast", "check_forecast", "hold_still"]

@@ -10,7 +10,7 @@ from typing import Any, Mapping
 
 import torch
 
-from lfplatform.evaluation.tables import _atomic_write_text
+from lfplatform.atomic_files import write_text_atomic
 
 
 def _plain(value: Any) -> Any:
@@ -36,7 +36,7 @@ def write_calibration(path: str | os.PathLike, calibration: Mapping[str, Any], t
     payload["time_step"] = float(time_step)
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write_text(target, json.dumps(payload) + "\n")
+    write_text_atomic(target, json.dumps(payload) + "\n")
     return target
 
 

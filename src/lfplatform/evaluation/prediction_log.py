@@ -29,7 +29,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import secrets
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -53,6 +52,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema as register_protobuf_schema
 
+from lfplatform.atomic_files import atomic_open
 from lfplatform.evaluation import class_colors
 
 PREDICTION_SCHEMA_NAME = "lfplatform.PredictedObjects"
@@ -346,19 +346,11 @@ def write_prediction_log(
     topics = topics or PredictionTopics()
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    temporary = target.parent / f".{target.name}.{secrets.token_hex(6)}.partial"
-    try:
-        with open(temporary, "xb") as stream:
-            count = _write_log(
-                stream, frames, tuple(class_names), float(time_step), frame_timestamps, frame_id, float(box_z),
-                float(box_height), topics, chunk_size,
-            )
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, target)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
+    with atomic_open(target, binary=True) as stream:
+        count = _write_log(
+            stream, frames, tuple(class_names), float(time_step), frame_timestamps, frame_id, float(box_z),
+            float(box_height), topics, chunk_size,
+        )
     return count
 
 

@@ -10,10 +10,10 @@ from __future__ import annotations
 import json
 import math
 import os
-import secrets
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from lfplatform.atomic_files import write_text_atomic
 from lfplatform.metrics import paper_table, results_to_json
 from lfplatform.metrics.matching import MetricInputError
 
@@ -119,19 +119,6 @@ def results_markdown(
     return "\n".join(lines) + "\n"
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    temporary = path.parent / f".{path.name}.{secrets.token_hex(6)}.partial"
-    try:
-        with open(temporary, "x", encoding="utf-8") as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        temporary.unlink(missing_ok=True)
-        raise
-
-
 def write_results(
     run_dir: str | os.PathLike,
     stage: str,
@@ -165,8 +152,8 @@ def write_results(
     directory = Path(run_dir)
     directory.mkdir(parents=True, exist_ok=True)
     markdown_path, json_path = directory / f"results_{stage}.md", directory / f"results_{stage}.json"
-    _atomic_write_text(markdown_path, markdown)
-    _atomic_write_text(json_path, text + "\n")
+    write_text_atomic(markdown_path, markdown)
+    write_text_atomic(json_path, text + "\n")
     return markdown_path, json_path
 
 

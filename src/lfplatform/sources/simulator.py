@@ -19,11 +19,10 @@ import fcntl
 import hashlib
 import json
 import logging
-import os
-import secrets
 from pathlib import Path
 from typing import Any, Mapping
 
+from lfplatform.atomic_files import write_text_atomic
 from lfplatform.data.mcap_io import read_scene, write_scene
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.sim import SimConfig, simulate_scenes
@@ -42,18 +41,6 @@ SCENES_PER_SPLIT_LIMIT = 1_000_000
 def scene_seed(seed: int, split: str, index: int) -> int:
     """The simulator seed of scene ``index`` of ``split``."""
     return seed * 10 * SCENES_PER_SPLIT_LIMIT + SPLIT_CODES[split] * SCENES_PER_SPLIT_LIMIT + index
-
-
-def _write_json_atomic(path: Path, payload: Any) -> None:
-    temporary = path.parent / f".{path.name}.{secrets.token_hex(6)}.partial"
-    try:
-        with open(temporary, "w") as stream:
-            json.dump(payload, stream, indent=1, sort_keys=True)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(temporary, path)
-    finally:
-        temporary.unlink(missing_ok=True)
 
 
 def _scene_file(split: str, index: int) -> str:
@@ -92,7 +79,7 @@ class _SimulatedDataset:
     def _generate(self, split: str, split_dir: Path) -> dict[str, Any]:
         config_path = self.root / "config.json"
         if not config_path.is_file():
-            _write_json_atomic(config_path, self.description)
+            write_text_atomic(config_path, json.dumps(self.description, indent=1, sort_keys=True))
         count = self.counts[split]
         missing = [i for i in range(count) if not (split_dir / _scene_file(split, i)).is_file()]
         if missing:
@@ -113,7 +100,7 @@ class _SimulatedDataset:
             "num_sweeps": [num_sweeps[i] for i in range(count)],
             "seeds": [scene_seed(self.seed, split, i) for i in range(count)],
         }
-        _write_json_atomic(split_dir / MANIFEST, manifest)
+        write_text_atomic(split_dir / MANIFEST, json.dumps(manifest, indent=1, sort_keys=True))
         return manifest
 
 

@@ -15,7 +15,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from lfplatform.evaluation.tables import _atomic_write_text, read_results
+from lfplatform.atomic_files import write_text_atomic
+from lfplatform.evaluation.tables import read_results
 from lfplatform.study.definition import Ordering, Study, Table
 from lfplatform.study.runner import seed_directory, test_finished
 
@@ -271,6 +272,6 @@ def write_report(study: Study, root: Path, target: Path, *, logger: str | None =
         text = existing.rstrip("\n") + "\n\n" + block
     else:
         text = f"# Results: study `{study.name}`\n\n" + block
-    _atomic_write_text(target, text)
+    write_text_atomic(target, text)
     dashboards = log_to_dashboard(study, results, root, logger, times, images) if logger else 0
     return target, dashboards

@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 from typing import Callable, Iterable
 
-from lfplatform.evaluation.tables import _atomic_write_text
+from lfplatform.atomic_files import write_text_atomic
 from lfplatform.study.definition import Row, Study
 
 PYTHON_CLI = [sys.executable, "-m", "lfplatform.cli"]
@@ -155,9 +155,7 @@ def record_invocation(root: Path, study: Study, command: list[str]) -> None:
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         "cpus": os.cpu_count(),
     })
-    temporary = path.with_suffix(".json.partial")
-    temporary.write_text(json.dumps(history, indent=2) + "\n")
-    os.replace(temporary, path)
+    write_text_atomic(path, json.dumps(history, indent=2) + "\n")
 
 
 # ------------------------------------------------------------------------------------------------ running
@@ -170,7 +168,7 @@ def _add_timing(directory: Path, stage: str, seconds: float) -> None:
     except json.JSONDecodeError:
         timing = {}
     timing[f"{stage}_seconds"] = timing.get(f"{stage}_seconds", 0.0) + seconds
-    _atomic_write_text(path, json.dumps(timing, indent=2) + "\n")
+    write_text_atomic(path, json.dumps(timing, indent=2) + "\n")
 
 
 def _run_step(arguments: list[str], directory: Path, stage: str, lock: StudyLock) -> int:
@@ -199,7 +197,7 @@ def _run_step(arguments: list[str], directory: Path, stage: str, lock: StudyLock
 def fit_arguments(study: Study, row: Row, seed: int, root: Path, extra: list[str]) -> list[str]:
     directory = seed_directory(root, row.key, seed) / "fit"
     arguments = ["fit", *study.common, *row.overrides, *extra, f"seed={seed}", f"hydra.run.dir={directory}"]
-    resume = directory / "checkpoints" / "last.ckpt"
+    resume = checkpoint_of(root, row, seed)
     if resume.is_file():
         arguments.append(f"ckpt_path={resume}")
     return arguments
@@ -245,7 +243,7 @@ def run_study(
                 say("done, skipped")
                 continue
             if row.trained and not fit_finished(root, key, seed):
-                resuming = (directory / "fit" / "checkpoints" / "last.ckpt").is_file()
+                resuming = checkpoint_of(root, row, seed).is_file()
                 say(f"{'resuming' if resuming else 'training'} (log {directory / 'fit.log'})")
                 code = _run_step(fit_arguments(study, row, seed, root, extra), directory, "fit", lock)
                 if code != 0 or not fit_finished(root, key, seed):

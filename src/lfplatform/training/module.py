@@ -17,7 +17,7 @@ import torch
 from lfplatform.data.batch import Batch
 from lfplatform.data.structures import CLASS_NAMES
 from lfplatform.decode.postprocess import detect_objects
-from lfplatform.decode.zero_motion import FORECASTS, apply_forecast
+from lfplatform.decode.zero_motion import apply_forecast, check_forecast
 from lfplatform.evaluation.figures import log_calibration_figure, log_validation_figures
 from lfplatform.losses import LaserFlowLoss
 from lfplatform.metrics import BEVAveragePrecision, ForecastL2AtRecall, RegionOfInterest, TrajectoryCalibration
@@ -67,9 +67,7 @@ class LaserFlowModule(L.LightningModule):
         self.classes = tuple(classes)
         self.optimizer_cfg, self.scheduler_cfg = dict(optimizer), dict(scheduler)
         self.postprocess_cfg, self.evaluation_cfg = dict(postprocess), dict(evaluation)
-        self.forecast = str(self.evaluation_cfg.get("forecast", "model"))
-        if self.forecast not in FORECASTS:
-            raise ValueError(f"evaluation.forecast must be one of {', '.join(FORECASTS)}, got {self.forecast!r}")
+        self.forecast = check_forecast(str(self.evaluation_cfg.get("forecast", "model")))
         self.future_interval = float(future_interval)
         lookup = [self.classes.index(name) if name in self.classes else 0 for name in CLASS_NAMES]
         self.register_buffer("class_lookup", torch.tensor(lookup, dtype=torch.long), persistent=False)
