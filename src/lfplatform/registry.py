@@ -12,8 +12,10 @@ from importlib import import_module
 from importlib.metadata import entry_points
 from typing import Any, Callable, Iterator
 
+from lfplatform.errors import UserError
 
-class RegistryError(KeyError):
+
+class RegistryError(UserError, KeyError):
     """Unknown or duplicate name; its message is one line meant for the user."""
 
     def __str__(self) -> str:  # KeyError quotes its message; we want it plain

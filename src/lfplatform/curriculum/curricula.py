@@ -13,10 +13,11 @@ import numbers
 
 import torch
 
+from lfplatform.errors import UserError
 from lfplatform.registry import CURRICULUM
 
 
-class CurriculumError(ValueError):
+class CurriculumError(UserError, ValueError):
     """Invalid curriculum parameter; the message names the fix."""
 
 

@@ -29,10 +29,11 @@ from typing import Any, Mapping
 import numpy as np
 
 from lfplatform.data.structures import BoxLabels, Sweep
+from lfplatform.errors import UserError
 from lfplatform.geometry.se3 import rotation_z
 
 
-class AugmentConfigError(ValueError):
+class AugmentConfigError(UserError, ValueError):
     """An augmentation setting is out of range or unknown."""
 
 

@@ -28,6 +28,7 @@ from lfplatform.data.mcap_io import McapFormatError, read_scene
 from lfplatform.data.samples import SampleBuilder
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import Scene
+from lfplatform.errors import UserError
 from lfplatform.registry import SOURCE
 
 log = logging.getLogger(__name__)
@@ -36,11 +37,11 @@ SPLITS: tuple[str, ...] = ("train", "val", "test")
 STAGE_SPLITS: dict[str, tuple[str, ...]] = {"fit": ("train", "val"), "validate": ("val",), "test": ("test",)}
 
 
-class DataConfigError(ValueError):
+class DataConfigError(UserError, ValueError):
     """A data config value is missing, unknown or out of range."""
 
 
-class SceneLoadError(ValueError):
+class SceneLoadError(UserError, ValueError):
     """A scene cannot be used as indexed (every sample of a batch failed, or a file changed under us)."""
 
 

@@ -91,6 +91,7 @@ from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 from lfplatform.atomic_files import atomic_open
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import CLASS_NAMES, BoxLabels, Scene, Sweep
+from lfplatform.errors import UserError
 
 FORMAT_VERSION = "1"
 LIDAR_FRAME = "lidar"
@@ -171,7 +172,7 @@ _FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offs
 _FOOTER_OPCODE = 0x02
 
 
-class McapFormatError(ValueError):
+class McapFormatError(UserError, ValueError):
     """A log that cannot be read as a Scene; the message is one line naming the file, topic and fix."""
 
 

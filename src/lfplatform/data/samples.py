@@ -30,6 +30,7 @@ from lfplatform.data.batch import Batch
 from lfplatform.data.range_image import BASE_CHANNELS, MAP_CHANNELS, build_range_image
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import BoxLabels, Scene
+from lfplatform.errors import UserError
 from lfplatform.geometry.se3 import relative_pose
 
 
@@ -39,7 +40,7 @@ from lfplatform.geometry.se3 import relative_pose
 PARTIAL_LABEL_TOLERANCE = 0.25
 
 
-class SampleError(ValueError):
+class SampleError(UserError, ValueError):
     """A scene cannot give the requested sample (index, labels or per-point fields are wrong)."""
 
 

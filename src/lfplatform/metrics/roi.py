@@ -7,8 +7,10 @@ from typing import Any, Mapping
 
 import torch
 
+from lfplatform.errors import UserError
 
-class RegionOfInterestError(ValueError):
+
+class RegionOfInterestError(UserError, ValueError):
     """A region of interest was configured wrongly."""
 
 

@@ -9,8 +9,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from lfplatform.errors import UserError
 
-class NetworkInputError(ValueError):
+
+class NetworkInputError(UserError, ValueError):
     """A tensor or option handed to the network has the wrong shape or value; the message says how to fix it."""
 
 

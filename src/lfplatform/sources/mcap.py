@@ -8,12 +8,13 @@ from typing import Mapping
 from lfplatform.data.mcap_io import McapTopics, read_scene
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import Scene
+from lfplatform.errors import UserError
 from lfplatform.registry import SOURCE
 
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 
 
-class SourceConfigError(ValueError):
+class SourceConfigError(UserError, ValueError):
     """A source option is missing, unknown or points at nothing."""
 
 

@@ -12,10 +12,12 @@ import lightning as L
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from lfplatform.errors import CheckpointError, UserError
+
 log = logging.getLogger("lfplatform")
 
 
-class ConfigValueError(ValueError):
+class ConfigValueError(UserError, ValueError):
     """An invalid value in the composed config; printed as one line by the CLI."""
 
 

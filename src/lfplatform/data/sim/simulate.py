@@ -23,10 +23,11 @@ from lfplatform.data.sim import raycast
 from lfplatform.data.sim.agents import AgentState, Traffic
 from lfplatform.data.sim.world import WorldMap, build_structures
 from lfplatform.data.structures import BoxLabels, Scene, Sweep
+from lfplatform.errors import UserError
 from lfplatform.geometry.projection import column_to_azimuth
 
 
-class SimConfigError(ValueError):
+class SimConfigError(UserError, ValueError):
     """Invalid simulator configuration; the message names the field and the fix."""
 
 

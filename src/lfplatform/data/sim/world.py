@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lfplatform.errors import UserError
+
 # +x, +y, -x, -y; turning left is (d + 1) % 4, right (d + 3) % 4, back (d + 2) % 4.
 DIRECTIONS = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
 
@@ -43,7 +45,7 @@ MARKING_ALBEDO = 0.65
 SIDEWALK_ALBEDO = 0.28
 
 
-class WorldConfigError(ValueError):
+class WorldConfigError(UserError, ValueError):
     """Invalid world parameters; the message names the parameter and the fix."""
 
 

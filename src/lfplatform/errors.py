@@ -1,0 +1,43 @@
+"""The one base class of user-facing errors.
+
+A :class:`UserError` is a mistake in what the user asked for or handed in: a config value, an override, a
+checkpoint, a data file. Every module raises its own subclass (``ConfigValueError``, ``DataConfigError``,
+``McapFormatError``, ...); the ``lfplatform`` command catches them once (``lfplatform.cli.main``), prints the
+message as one line ``lfplatform <command>: error: <message>`` and exits with code 2; ``--verbose`` prints the
+traceback first. Anything else is a bug and ends in a traceback.
+
+A message says what is wrong and how to fix it, in one line.
+"""
+
+from __future__ import annotations
+
+import re
+
+USER_ERROR_EXIT_CODE = 2
+
+
+class UserError(Exception):
+    """A mistake in what the user asked for or gave; printed as one line, exit code 2."""
+
+
+class CheckpointError(UserError, ValueError):
+    """A checkpoint that cannot be used: unreadable, not an lfplatform checkpoint, or holding code."""
+
+
+# Lines of omegaconf/Hydra messages that repeat what the first line says.
+_NOISE = re.compile(r"^\s*(full_key|object_type|reference_type|value|msg)\s*[:=]")
+# A DataLoader worker re-raises its exception with the worker's traceback in the message.
+_WORKER_TRACEBACK = "Original Traceback (most recent call last):"
+
+
+def one_line(message: str) -> str:
+    """A message as one line: a worker's traceback reduced to its last line, the noise lines of omegaconf
+    messages dropped, the remaining lines joined with ``; ``."""
+    text = str(message)
+    if _WORKER_TRACEBACK in text:
+        last = [line for line in text.split(_WORKER_TRACEBACK, 1)[1].splitlines() if line.strip()]
+        text = last[-1] if last else text
+        # "package.module.SomeError: the message" -> "the message"
+        text = re.sub(r"^[A-Za-z_][\w.]*(Error|Exception): ", "", text.strip())
+    lines = [line.strip() for line in text.splitlines() if line.strip() and not _NOISE.match(line)]
+    return "; ".join(lines).replace(".;", ";")
