@@ -14,6 +14,9 @@ defaults:
 seed: 42
 # Checkpoint to start from: a path, or `last` for the newest last.ckpt under output_root (resume).
 ckpt_path: null
+# `fit` writes checkpoints/last.ckpt (the latest state) at every validation and at the end; set N to write it
+# every N optimiser steps as well. checkpoints/best-<step>.ckpt holds the lowest val/loss.
+checkpoint_every_n_steps: null
 # Where runs go: every run gets its own directory <output_root>/<run_name>.
 output_root: outputs
 run_name: ${now:%Y-%m-%d_%H-%M-%S}

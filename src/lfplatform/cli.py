@@ -4,6 +4,12 @@
 The subcommand is kept in the environment variable ``LFPLATFORM_COMMAND`` and removed from ``sys.argv``
 before Hydra parses it: Lightning's DDP launcher re-executes ``sys.argv`` for ranks > 0, and those
 processes read the subcommand back from the (inherited) environment.
+
+Errors in what the user typed or handed in are caught once, in :func:`main`: a
+:class:`~lfplatform.errors.UserError` (every module's config, data and checkpoint errors derive from it), Hydra's
+own composition and override errors, and omegaconf's missing-value and interpolation errors print one line,
+``lfplatform <command>: error: <message>``, and exit with code 2; ``--verbose`` (or ``LFPLATFORM_VERBOSE=1``)
+prints the traceback before that line. Anything else is a bug: a traceback and exit code 1.
 """
 
 from __future__ import annotations
@@ -12,9 +18,13 @@ import logging
 import os
 import re
 import sys
+import traceback
 from pathlib import Path
 
+from lfplatform.errors import USER_ERROR_EXIT_CODE, UserError, one_line
+
 COMMAND_ENV = "LFPLATFORM_COMMAND"
+VERBOSE_ENV = "LFPLATFORM_VERBOSE"
 HYDRA_COMMANDS = ("fit", "validate", "test", "predict", "data")
 COMMANDS = HYDRA_COMMANDS + ("plugins", "bench", "ablate")
 # Config groups that are not in the primary defaults list (so that ``+fusion=...`` works as typed) and the
@@ -38,13 +48,10 @@ commands:
 
 Overrides use Hydra syntax, e.g. `lfplatform fit +fusion=early trainer.max_steps=100`; `-m` runs sweeps.
 `lfplatform fit --help` shows the config groups; `--cfg job` prints the composed config.
+A mistake in what you typed or gave prints one line and exits with code 2; `--verbose` adds the traceback.
 """
 
 log = logging.getLogger("lfplatform")
-
-
-class UserError(Exception):
-    """A mistake in what the user asked for; printed as one line, exit code 2."""
 
 
 def _config_dir() -> str:
@@ -65,9 +72,9 @@ def _group_options(group: str) -> list[str]:
 _GROUP_OVERRIDE = re.compile(r"^(?P<prefix>[+~]*)(?P<group>[A-Za-z_]+)=(?P<value>.*)$")
 
 
-def normalise_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
+def normalise_overrides(overrides: list[str], fill: bool = True) -> tuple[list[str], list[str]]:
     """Spell appended groups with ``+`` (``fusion=early`` means ``+fusion=early``), check their values
-    against the available configs, and fill in the groups the user left out.
+    against the available configs, and (with ``fill``) fill in the groups the user left out.
 
     Returns the new override list and the overrides that were filled in.
     """
@@ -89,7 +96,7 @@ def normalise_overrides(overrides: list[str]) -> tuple[list[str], list[str]]:
             result.append(f"+{group}={value}")
         else:
             result.append(item)
-    filled = [f"+{group}={default}" for group, default in APPENDED_GROUPS.items() if group not in seen]
+    filled = [f"+{group}={default}" for group, default in APPENDED_GROUPS.items() if group not in seen and fill]
     # Hydra's argparse takes the overrides as one positional run: put the filled ones next to the user's.
     positions = [i for i, item in enumerate(result) if "=" in item and not item.startswith("-")]
     at = positions[-1] + 1 if positions else 0
@@ -116,28 +123,64 @@ def _run_hydra(command: str) -> None:
     import hydra
     from omegaconf import DictConfig
 
-    from lfplatform.registry import RegistryError
-
     @hydra.main(config_path=_config_dir(), config_name="lfplatform", version_base="1.3")
     def app(cfg: DictConfig) -> None:
         from lfplatform.training import commands
 
-        try:
-            commands.run(command, cfg)
-        except (UserError, RegistryError, commands.ConfigValueError) as err:
-            if os.environ.get("HYDRA_FULL_ERROR") == "1":
-                raise
-            print(f"lfplatform {command}: error: {err}", file=sys.stderr)
-            sys.exit(2)
+        commands.run(command, cfg)
 
+    # Hydra re-raises instead of printing a shortened traceback itself: main() reports what it raised.
+    os.environ["HYDRA_FULL_ERROR"] = "1"
     app()
+
+
+def user_error_message(error: BaseException) -> str | None:
+    """The one-line message of a user-facing error, or None for anything else (a bug)."""
+    if isinstance(error, UserError):
+        return one_line(str(error))
+    if "hydra" in sys.modules:
+        from hydra.errors import CompactHydraException
+
+        if isinstance(error, CompactHydraException):
+            # "Could not override 'x.y'. To append to your config use +x.y=1" + omegaconf's "Key 'y' is not in struct"
+            parts = [str(error)]
+            cause = error.__cause__
+            if cause is not None and str(cause).strip() and str(cause).splitlines()[0] not in parts[0]:
+                parts.append(str(cause).splitlines()[0])
+            return one_line("\n".join(parts))
+    if "omegaconf" in sys.modules:
+        from omegaconf.errors import InterpolationResolutionError, MissingMandatoryValue
+
+        if isinstance(error, MissingMandatoryValue):
+            key = getattr(error, "full_key", "") or ""
+            hint = f"; set it on the command line ({key}=...)" if key else ""
+            return one_line(str(error)) + hint
+        if isinstance(error, InterpolationResolutionError):
+            return one_line(str(error))
+    return None
 
 
 def main(argv: list[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
     if "--verbose" in args:
         args.remove("--verbose")
-        os.environ["HYDRA_FULL_ERROR"] = "1"
+        os.environ[VERBOSE_ENV] = "1"  # inherited by DDP ranks and the study's runs
+    try:
+        _main(args)
+    except Exception as error:
+        message = user_error_message(error)
+        if message is None:
+            raise
+        if os.environ.get(VERBOSE_ENV) == "1":
+            traceback.print_exc()
+        command = os.environ.get(COMMAND_ENV, "")
+        command = "data generate" if command == "data" else command
+        prefix = f"lfplatform {command}" if command else "lfplatform"
+        print(f"{prefix}: error: {message}", file=sys.stderr, flush=True)
+        sys.exit(USER_ERROR_EXIT_CODE)
+
+
+def _main(args: list[str]) -> None:
     if not args and COMMAND_ENV not in os.environ or args[:1] in (["-h"], ["--help"]):
         print(USAGE, end="")
         sys.exit(0 if args else 2)
@@ -171,11 +214,8 @@ def main(argv: list[str] | None = None) -> None:
         args.pop(0)
         command = "data generate"
 
-    try:
-        overrides, filled = normalise_overrides(args) if command in ("fit", "validate", "test", "predict") else (args, [])
-    except UserError as err:
-        print(f"lfplatform {command}: error: {err}", file=sys.stderr)
-        sys.exit(2)
+    # `data generate` uses only the data group: its choices are checked, no network groups filled in.
+    overrides, filled = normalise_overrides(args, fill=command != "data generate")
     if filled and "--help" not in overrides and "--cfg" not in " ".join(overrides):
         os.environ["LFPLATFORM_FILLED_DEFAULTS"] = " ".join(filled)
     sys.argv = [sys.argv[0]] + overrides

@@ -49,11 +49,56 @@ def resolve_sensor(sensor_cfg: str | Mapping[str, Any] | SensorSpec) -> SensorSp
     """A SensorSpec from a preset name or a dict of SensorSpec fields."""
     if isinstance(sensor_cfg, SensorSpec):
         return sensor_cfg
-    if isinstance(sensor_cfg, str):
-        return SensorSpec.preset(sensor_cfg)
-    if isinstance(sensor_cfg, Mapping):
-        return SensorSpec.from_dict(dict(sensor_cfg))
+    try:
+        if isinstance(sensor_cfg, str):
+            return SensorSpec.preset(sensor_cfg)
+        if isinstance(sensor_cfg, Mapping):
+            return SensorSpec.from_dict(dict(sensor_cfg))
+    except (TypeError, ValueError) as exc:
+        raise DataConfigError(f"data.sensor: {exc}") from exc
     raise DataConfigError(f"data.sensor must be a preset name or a dict of SensorSpec fields, got {sensor_cfg!r}")
+
+
+def describe_sensor(sensor: SensorSpec) -> str:
+    """``'small' (32 beams x 512 columns, 10 Hz, 1-70 m)``."""
+    return (f"'{sensor.name}' ({sensor.height} beams x {sensor.width} columns, {sensor.rotation_hz:g} Hz, "
+            f"{sensor.min_range:g}-{sensor.max_range:g} m)")
+
+
+def same_sensor(a: SensorSpec, b: SensorSpec) -> bool:
+    """Whether two sensors give the same range images (every field but the name)."""
+    fields = lambda s: {k: v for k, v in s.to_dict().items() if k != "name"}  # noqa: E731
+    return fields(a) == fields(b)
+
+
+def check_scene_sensor(path: Path, scene: Scene, sensor: SensorSpec) -> None:
+    """Refuse a scene recorded with another sensor than ``sensor`` (a log's ``lfplatform.sensor`` metadata
+    wins over the config when it is read, so the range images would be built for the wrong beams and columns)."""
+    if not isinstance(scene.sensor, SensorSpec) or same_sensor(scene.sensor, sensor):
+        return
+    from lfplatform.data.sensor import SENSOR_PRESETS
+
+    preset = next((name for name, spec in SENSOR_PRESETS.items() if same_sensor(spec, scene.sensor)), None)
+    fix = f"data.sensor={preset}" if preset else "data.sensor={...the log's lfplatform.sensor fields...}"
+    raise DataConfigError(
+        f"{path} was recorded with sensor {describe_sensor(scene.sensor)} (its lfplatform.sensor metadata) but "
+        f"data.sensor is {describe_sensor(sensor)}; set {fix} or convert the log"
+    )
+
+
+def check_scene_rings(path: Path, scene: Scene, sensor: SensorSpec) -> None:
+    """A scene whose ring (beam) indices do not fit the sensor's beams cannot form range images."""
+    for index, sweep in enumerate(scene.sweeps):
+        if sweep.ring is None or len(sweep.ring) == 0:
+            continue
+        ring = np.asarray(sweep.ring)
+        low, high = int(ring.min()), int(ring.max())
+        if low < 0 or high >= sensor.height:
+            bad = high if high >= sensor.height else low
+            raise SceneLoadError(
+                f"{path} sweep {index} has ring index {bad} outside [0, {sensor.height}) of sensor "
+                f"{describe_sensor(sensor)}; the log comes from another sensor or its ring field is wrong"
+            )
 
 
 class SceneSampleDataset(Dataset):
@@ -93,16 +138,19 @@ class SceneSampleDataset(Dataset):
         self.skipped = 0
         self._scenes: OrderedDict[int, Scene] = OrderedDict()
         self._failed: set[int] = set()
+        self._failures: dict[int, str] = {}
+        self._names: dict[str, int] = {}
 
         scene_ids, sweep_ids = [], []
         for scene_id, path in enumerate(self.paths):
             try:
                 if num_sweeps is None:
-                    indices = np.asarray(builder.sample_indices(self.load(path)), dtype=np.int64)
+                    indices = np.asarray(builder.sample_indices(self._checked(scene_id, self.load(path))),
+                                         dtype=np.int64)
                 else:
                     labelled = labelled_sweeps(path) if labelled_sweeps is not None else None
                     indices = np.asarray(builder.indices_for(num_sweeps(path), labelled), dtype=np.int64)
-            except McapFormatError as exc:
+            except (McapFormatError, SceneLoadError) as exc:
                 if not skip_failures:
                     raise
                 self._record_failure(scene_id, exc)
@@ -111,6 +159,12 @@ class SceneSampleDataset(Dataset):
             sweep_ids.append(indices)
         self.scene_ids = np.concatenate(scene_ids).astype(np.int64) if scene_ids else np.zeros(0, np.int64)
         self.sweep_ids = np.concatenate(sweep_ids).astype(np.int64) if sweep_ids else np.zeros(0, np.int64)
+        if len(self.scene_ids) == 0 and self._failures:
+            first = min(self._failures)
+            raise DataConfigError(
+                f"no samples: {len(self._failures)} of {len(self.paths)} scene(s) failed to load and the rest give no "
+                f"{builder.num_sweeps}-sweep sample; first failure: {self._failures[first]}"
+            )
         if len(self.scene_ids) == 0:
             raise DataConfigError(
                 f"no samples: {len(self.paths)} scene(s) give no {builder.num_sweeps}-sweep sample; use longer scenes "
@@ -125,7 +179,22 @@ class SceneSampleDataset(Dataset):
         state["_scenes"] = OrderedDict()
         return state
 
+    def _checked(self, scene_id: int, scene: Scene) -> Scene:
+        """The scene, after checking that it fits the sensor and that no other scene of this dataset has its
+        name (frame ids are ``<scene name>:<sweep>``: two scenes of one name would be scored as one)."""
+        path = self.paths[scene_id]
+        check_scene_sensor(path, scene, self.builder.sensor)
+        check_scene_rings(path, scene, self.builder.sensor)
+        other = self._names.setdefault(scene.name, scene_id)
+        if other != scene_id:
+            raise DataConfigError(
+                f"{self.paths[other]} and {path} both hold scene '{scene.name}' (the lfplatform.scene metadata name, "
+                "else the file name): their frames would be scored as one; give each log its own scene name"
+            )
+        return scene
+
     def _record_failure(self, scene_id: int, error: Exception) -> None:
+        self._failures.setdefault(scene_id, str(error))
         self._failed.add(scene_id)
         self.skipped += 1
         log.warning("skipping a sample of %s (%s); %d sample(s) skipped so far in this process",
@@ -135,7 +204,7 @@ class SceneSampleDataset(Dataset):
         if scene_id in self._scenes:
             self._scenes.move_to_end(scene_id)
             return self._scenes[scene_id]
-        scene = self.load(self.paths[scene_id])
+        scene = self._checked(scene_id, self.load(self.paths[scene_id]))
         self._scenes[scene_id] = scene
         if len(self._scenes) > self.cache_scenes:
             self._scenes.popitem(last=False)
@@ -314,8 +383,18 @@ class LaserFlowDataModule(L.LightningDataModule):
     def predict_scenes(self) -> Iterator[Scene]:
         """The scenes of ``predict_split`` in order, loaded one at a time (for sequential, streaming predict)."""
         paths, load = self._predict_inputs()
+        names: dict[str, Path] = {}
         for path in paths:
-            yield load(path)
+            scene = load(path)
+            check_scene_sensor(path, scene, self._sensor)
+            check_scene_rings(path, scene, self._sensor)
+            if scene.name in names:
+                raise DataConfigError(
+                    f"{names[scene.name]} and {path} both hold scene '{scene.name}': their predictions would share "
+                    "frame ids; give each log its own scene name"
+                )
+            names[scene.name] = Path(path)
+            yield scene
 
     def _predict_dataset(self) -> SceneSampleDataset:
         paths, load = self._predict_inputs()

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
+import pickle
+import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -44,18 +48,55 @@ def resolve_checkpoint(cfg: DictConfig) -> Path | None:
         return None
     if cfg.ckpt_path == "last":
         return find_last_checkpoint(Path(cfg.output_root))
-    path = Path(cfg.ckpt_path)
+    path = Path(str(cfg.ckpt_path)).expanduser()
     if not path.is_file():
         raise ConfigValueError(f"ckpt_path={cfg.ckpt_path}: no such checkpoint file")
     return path
 
 
-def _checkpoint_config(path: Path) -> dict[str, Any]:
-    checkpoint = torch.load(path, map_location="cpu", weights_only=False)
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """An lfplatform checkpoint, read with ``torch.load(weights_only=True)``: tensors and plain containers only,
+    so a file carrying a pickled object (code that would run on load) is refused before anything of it runs.
+
+    Raises :class:`~lfplatform.errors.CheckpointError` naming the file and the reason when it is unreadable,
+    holds objects other than tensors and plain containers, or is not an lfplatform checkpoint.
+    """
+    where = f"ckpt_path={path}"
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        if "Weights only load failed" not in str(exc):
+            raise CheckpointError(f"{where} is not a PyTorch checkpoint ({one_line_reason(exc)})") from exc
+        found = re.search(r"GLOBAL ([\w.]+)|global: ([\w.]+)", str(exc))
+        culprit = next((g for g in found.groups() if g), "") if found else ""
+        raise CheckpointError(
+            f"{where} refused: it holds pickled Python objects{f' ({culprit})' if culprit else ''}, which could run "
+            "code when loaded; lfplatform reads checkpoints as tensors and plain containers only, so use one "
+            "that `lfplatform fit` wrote"
+        ) from exc
+    except (EOFError, KeyError, RuntimeError, ValueError, zipfile.BadZipFile, OSError) as exc:
+        raise CheckpointError(
+            f"{where} is not a readable PyTorch checkpoint ({one_line_reason(exc)}); it may be truncated or another "
+            "kind of file"
+        ) from exc
+    if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("state_dict"), dict):
+        raise CheckpointError(f"{where} is not an lfplatform checkpoint (no state_dict); use one that `lfplatform fit` wrote")
+    config = checkpoint.get("hyper_parameters", {}).get("config", {}) if isinstance(checkpoint.get("hyper_parameters"), dict) else None
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{where} is not an lfplatform checkpoint (no run config); use one that `lfplatform fit` wrote")
+    return checkpoint
+
+
+def one_line_reason(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= 160 else text[:157] + "..."
+
+
+def _checkpoint_config(checkpoint: dict[str, Any]) -> dict[str, Any]:
     return checkpoint.get("hyper_parameters", {}).get("config", {})
 
 
-def model_config_for(cfg: DictConfig, checkpoint: Path | None, command: str) -> DictConfig:
+def model_config_for(cfg: DictConfig, checkpoint: dict[str, Any] | None, command: str) -> DictConfig:
     """For evaluation commands the architecture comes from the checkpoint: the network groups the user did
     not choose explicitly (fusion, curriculum, head: filled-in defaults) and the model, and the sensor and
     sweep layout of the data it was trained on."""
@@ -149,18 +190,25 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
     from lfplatform.curriculum.callback import AlphaAnnealing
+    from lfplatform.training.checkpointing import LastCheckpoint
 
     callbacks: list = [RichProgressBar(leave=True)]
     if command == "fit":
+        every = cfg.get("checkpoint_every_n_steps")
+        if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 0):
+            raise ConfigValueError(f"checkpoint_every_n_steps must be an integer >= 0 or null, got {every!r}")
         callbacks += [
+            # best-{step}.ckpt: the lowest val/loss so far
             ModelCheckpoint(
                 dirpath=str(run_dir / "checkpoints"),
                 filename="best-{step}",
                 monitor="val/loss",
                 mode="min",
                 save_top_k=1,
-                save_last=True,
+                save_last=False,
             ),
+            # last.ckpt: the latest state, at every validation and every checkpoint_every_n_steps steps
+            LastCheckpoint(run_dir / "checkpoints", every_n_steps=every),
             AlphaAnnealing(),
             LearningRateMonitor(logging_interval="step"),
             RichModelSummary(max_depth=2),
@@ -197,6 +245,20 @@ def report_results(cfg: DictConfig, trainer: L.Trainer, module, stage: str, run_
     print(f"run directory: {run_dir.resolve()}", flush=True)
 
 
+@contextlib.contextmanager
+def _checkpoint_fits(checkpoint: Path | None):
+    """Turn torch's "Error(s) in loading state_dict" (weights of another architecture) into a one-line error."""
+    try:
+        yield
+    except RuntimeError as exc:
+        if checkpoint is None or "loading state_dict" not in str(exc):
+            raise
+        raise CheckpointError(
+            f"ckpt_path={checkpoint}: its weights do not fit the model built from the checkpoint's config and the "
+            f"overrides ({one_line_reason(exc)}); drop the overrides that change the network"
+        ) from exc
+
+
 def run(command: str, cfg: DictConfig) -> None:
     if command == "data generate":
         return generate_data(cfg)
@@ -206,6 +268,7 @@ def run(command: str, cfg: DictConfig) -> None:
     if filled:
         log.info("filled in defaults: %s", filled)
     from lfplatform.decode.zero_motion import FORECASTS
+    from lfplatform.training.checkpointing import save_last_checkpoint
 
     forecast = cfg.evaluation.get("forecast", "model")
     if forecast not in FORECASTS:
@@ -213,7 +276,14 @@ def run(command: str, cfg: DictConfig) -> None:
     run_dir = run_directory()
     L.seed_everything(int(cfg.seed), workers=True)
     checkpoint = resolve_checkpoint(cfg)
-    cfg = model_config_for(cfg, checkpoint, command)
+    # Read (weights_only) and checked before anything else runs; Lightning reads it again with weights_only too.
+    loaded = load_checkpoint(checkpoint) if checkpoint is not None else None
+    if command == "fit" and loaded is not None and "loops" not in loaded:
+        raise CheckpointError(
+            f"ckpt_path={checkpoint} holds weights but no training state to resume; resume from a last.ckpt or "
+            "best-*.ckpt that `lfplatform fit` wrote"
+        )
+    cfg = model_config_for(cfg, loaded, command)
     datamodule = build_datamodule(cfg)
     module = build_module(cfg, datamodule)
     trainer = build_trainer(cfg, run_dir, command)
@@ -221,28 +291,31 @@ def run(command: str, cfg: DictConfig) -> None:
     if command == "fit":
         if checkpoint is not None:
             log.info("resuming from %s", checkpoint)
-        trainer.fit(module, datamodule=datamodule, ckpt_path=str(checkpoint) if checkpoint else None)
+        with _checkpoint_fits(checkpoint):
+            trainer.fit(module, datamodule=datamodule, ckpt_path=str(checkpoint) if checkpoint else None,
+                        weights_only=True)
         if module.last_metrics_step != trainer.global_step:  # no validation ran at the final step
             trainer.validate(module, datamodule=datamodule, verbose=False)
-        # ModelCheckpoint writes last.ckpt at validations only; make it the final weights whatever the interval.
-        trainer.save_checkpoint(str(run_dir / "checkpoints" / "last.ckpt"))
+        # last.ckpt is written at validations (and every N steps); make it the final state whatever the interval.
+        save_last_checkpoint(trainer, run_dir / "checkpoints")
         print(f"rank {trainer.global_rank}: training finished at global step {trainer.global_step}", flush=True)
         stage = "val"
     elif command in ("validate", "test"):
         if checkpoint is None:
             raise ConfigValueError(f"{command} needs a checkpoint: ckpt_path=PATH or ckpt_path=last")
         run = trainer.validate if command == "validate" else trainer.test
-        run(module, datamodule=datamodule, ckpt_path=str(checkpoint), verbose=False)
+        with _checkpoint_fits(checkpoint):
+            run(module, datamodule=datamodule, ckpt_path=str(checkpoint), verbose=False, weights_only=True)
         stage = "val" if command == "validate" else "test"
     elif command == "predict":
-        return predict(cfg, trainer, module, datamodule, checkpoint, run_dir)
+        return predict(cfg, trainer, module, datamodule, loaded, run_dir)
     else:
         raise ConfigValueError(f"unknown command '{command}'")
     if trainer.is_global_zero:
         report_results(cfg, trainer, module, stage, run_dir)
 
 
-def predict(cfg, trainer, module, datamodule, checkpoint, run_dir: Path) -> None:
+def predict(cfg, trainer, module, datamodule, checkpoint: dict[str, Any] | None, run_dir: Path) -> None:
     """Detections and forecasts of every frame of ``input`` (a split name or an .mcap log), run sweep by sweep
     with the streaming predictor (each sweep's features are computed once), written as an MCAP log:
     foxglove.SceneUpdate markers and machine-readable objects at the input point clouds' timestamps."""
@@ -254,7 +327,10 @@ def predict(cfg, trainer, module, datamodule, checkpoint, run_dir: Path) -> None
     output = Path(cfg.output) if cfg.output else run_dir / "predictions.mcap"
     if output.suffix != ".mcap":
         raise ConfigValueError(f"output={output}: predictions are written as MCAP; name the file *.mcap")
-    module.load_state_dict(torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"])
+    try:
+        module.load_state_dict(checkpoint["state_dict"])
+    except RuntimeError as exc:  # missing / unexpected keys or shapes: another architecture
+        raise CheckpointError(f"ckpt_path={cfg.ckpt_path}: its weights do not fit the model ({one_line_reason(exc)})") from exc
     use_cuda = cfg.trainer.accelerator in ("gpu", "cuda", "auto") and torch.cuda.is_available()
     network = module.network.to("cuda" if use_cuda else "cpu").eval()
     datamodule.predict_split = str(cfg.input)

@@ -1,0 +1,67 @@
+"""``checkpoints/last.ckpt``: the latest training state, at every validation and every N optimiser steps.
+
+Lightning's ``ModelCheckpoint(save_last=True, monitor=...)`` rewrites last.ckpt only when the monitored metric
+improves, so a run killed after validations at steps 3, 6 and 9 would resume from step 3. :class:`LastCheckpoint`
+writes it at the end of every validation of ``fit`` (not the sanity check), every ``every_n_steps`` optimiser
+steps when set (``checkpoint_every_n_steps``), and at the end of ``fit``; the best-``val/loss`` checkpoint stays
+with ``ModelCheckpoint``.
+
+Each write goes to a hidden temporary beside last.ckpt that rank 0 renames onto it, so a kill during a write
+leaves the previous last.ckpt whole (a leftover temporary is overwritten by the next write).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import lightning as L
+from lightning.pytorch.callbacks import Checkpoint
+
+LAST = "last.ckpt"
+
+
+def save_last_checkpoint(trainer: L.Trainer, dirpath: str | os.PathLike) -> Path:
+    """Write the trainer's full state to ``dirpath/last.ckpt`` atomically; call it on every rank (DDP)."""
+    target = Path(dirpath) / LAST
+    temporary = target.with_name(f".{LAST}.partial")
+    trainer.save_checkpoint(str(temporary))  # every rank calls it; rank 0 writes, then all meet at a barrier
+    if trainer.is_global_zero:
+        with open(temporary, "rb") as stream:
+            os.fsync(stream.fileno())
+        os.replace(temporary, target)
+    trainer.strategy.barrier("lfplatform.last_checkpoint.replace")
+    return target
+
+
+class LastCheckpoint(Checkpoint):
+    """Keeps ``dirpath/last.ckpt`` the latest state of ``fit`` (see the module docstring).
+
+    Args:
+        dirpath: the run's checkpoint folder.
+        every_n_steps: also write it every that many optimiser steps (None or 0: at validations only).
+    """
+
+    def __init__(self, dirpath: str | os.PathLike, every_n_steps: int | None = None) -> None:
+        super().__init__()
+        if every_n_steps is not None and (isinstance(every_n_steps, bool) or not isinstance(every_n_steps, int)
+                                          or every_n_steps < 0):
+            raise ValueError(f"checkpoint_every_n_steps must be an integer >= 0 or null, got {every_n_steps!r}")
+        self.dirpath = Path(dirpath)
+        self.every_n_steps = int(every_n_steps or 0)
+        self._step_saved = -1
+
+    def save(self, trainer: L.Trainer) -> Path:
+        path = save_last_checkpoint(trainer, self.dirpath)
+        self._step_saved = trainer.global_step
+        return path
+
+    def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs, batch, batch_idx) -> None:
+        step = trainer.global_step
+        if self.every_n_steps and step > 0 and step % self.every_n_steps == 0 and step != self._step_saved:
+            self.save(trainer)
+
+    def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        if trainer.sanity_checking or trainer.state.fn != "fit":
+            return
+        self.save(trainer)
