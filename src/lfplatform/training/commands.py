@@ -360,5 +360,9 @@ def generate_data(cfg: DictConfig) -> None:
             f"data generate writes simulated datasets; data={data_cfg['source']['name']} is not simulated"
         )
     options = {k: v for k, v in data_cfg["source"].items() if k != "name"}
-    path = generate_dataset(options, resolve_sensor(data_cfg["sensor"]), Path(cfg.out))
-    print(f"dataset written to {Path(path).resolve()}")
+    stats: dict[str, int] = {}
+    path = generate_dataset(options, resolve_sensor(data_cfg["sensor"]), Path(cfg.out), stats=stats)
+    if stats["simulated"] == 0:
+        print(f"dataset already complete at {Path(path).resolve()} ({stats['scenes']} scenes); nothing simulated")
+    else:
+        print(f"dataset written to {Path(path).resolve()} ({stats['simulated']} of {stats['scenes']} scenes simulated)")
