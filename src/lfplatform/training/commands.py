@@ -65,9 +65,13 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        if "Weights only load failed" not in str(exc):
-            raise CheckpointError(f"{where} is not a PyTorch checkpoint ({one_line_reason(exc)})") from exc
         found = re.search(r"GLOBAL ([\w.]+)|global: ([\w.]+)", str(exc))
+        if "Weights only load failed" not in str(exc) or not (found or re.search(r"REDUCE|BUILD|global", str(exc))):
+            reason = re.search(r"WeightsUnpickler error:\s*(.+)", str(exc))
+            raise CheckpointError(
+                f"{where} is not a readable PyTorch checkpoint ({reason[1].strip() if reason else one_line_reason(exc)}); "
+                "it may be truncated or another kind of file"
+            ) from exc
         culprit = next((g for g in found.groups() if g), "") if found else ""
         raise CheckpointError(
             f"{where} refused: it holds pickled Python objects{f' ({culprit})' if culprit else ''}, which could run "
@@ -88,6 +92,10 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
 
 
 def one_line_reason(exc: BaseException) -> str:
+    if isinstance(exc, EOFError):
+        return "the file ends early: empty or truncated"
+    if isinstance(exc, KeyError):
+        return "not a file written by torch.save"
     text = " ".join(str(exc).split()) or type(exc).__name__
     return text if len(text) <= 160 else text[:157] + "..."
 

@@ -1,0 +1,333 @@
+"""Bad inputs, as a careless or hostile user gives them (issue 15): every mistake in what the user typed or
+handed in ends in one line ``lfplatform <command>: error: ...`` and exit code 2, no traceback (``--verbose``
+adds it); a checkpoint carrying a pickled payload is refused before any of it runs; ``last.ckpt`` is the latest
+state; bad scenes, foreign dataset folders and damaged caches are named, refused or repaired.
+
+The CLI cases run ``lfplatform.cli.main`` in this process (a few seconds each would add up to minutes as
+subprocesses); one case runs the installed command. docs/reliability.md lists the cases and their outcomes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+import lightning  # noqa: F401  (imported here: its log handler binds the stream of the first capture)
+import numpy as np
+import pytest
+import torch
+
+from conftest import TINY_RUN, run_cli
+from lfplatform.cli import main
+from lfplatform.errors import CheckpointError, UserError, one_line
+
+# A planted checkpoint's payload would create this file when unpickled.
+PAYLOAD_MARKER = "payload-ran"
+
+
+class _Payload:
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+def write_payload_checkpoint(path: Path, marker: Path) -> Path:
+    """A checkpoint that looks like lfplatform's but runs `touch marker` when loaded with weights_only=False."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({"state_dict": {}, "loops": {}, "hyper_parameters": {"config": {"payload": _Payload(marker)}}}, path)
+    return path
+
+
+# ---------------------------------------------------------------------------------------------- the CLI, in process
+@dataclasses.dataclass
+class Result:
+    code: int
+    out: str
+    err: str
+
+    def one_line_error(self) -> str:
+        """The error is one line, the last of stderr (log lines may come before it), and there is no traceback."""
+        assert self.code == 2, (self.code, self.err[-3000:])
+        assert "Traceback" not in self.err, self.err[-3000:]
+        lines = [line for line in self.err.strip().splitlines() if line.strip()]
+        errors = [line for line in lines if ": error: " in line]
+        assert len(errors) == 1 and errors[0] == lines[-1], self.err[-3000:]
+        return lines[-1]
+
+
+@pytest.fixture
+def cli(tmp_path, monkeypatch, capfd, dataset_cache):
+    """``cli(args) -> Result``: ``lfplatform ARGS`` run in this process, in tmp_path."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("LFPLATFORM_CACHE", str(dataset_cache))
+    monkeypatch.setenv("WANDB_MODE", "disabled")
+    for name in ("HYDRA_FULL_ERROR", "LFPLATFORM_VERBOSE", "LFPLATFORM_COMMAND", "LFPLATFORM_FILLED_DEFAULTS"):
+        monkeypatch.setenv(name, "")  # so that what main() sets is undone after the test
+        monkeypatch.delenv(name)
+    monkeypatch.setattr(sys, "argv", ["lfplatform"])
+
+    def run(args: list[str]) -> Result:
+        for name in ("LFPLATFORM_COMMAND", "LFPLATFORM_FILLED_DEFAULTS", "LFPLATFORM_VERBOSE"):
+            os.environ.pop(name, None)
+        capfd.readouterr()
+        code, handlers = 0, logging.root.handlers[:]
+        try:
+            main(list(args))
+        except SystemExit as exit_request:
+            code = exit_request.code if isinstance(exit_request.code, int) else 1
+        finally:
+            logging.root.handlers = handlers  # Hydra's handlers write to this run's captured streams
+        captured = capfd.readouterr()
+        return Result(code, captured.out, captured.err)
+
+    return run
+
+
+FIT = ["fit", *TINY_RUN, "trainer.max_steps=1"]
+MCAP = ["data.num_workers=0", "logger=csv", "trainer.max_steps=1"]
+
+# (case id, arguments, what the one line must say). Each would otherwise train, evaluate or generate data.
+CONFIG_CASES = [
+    ("fusion.channels=0", [*FIT, "fusion.channels=0"], ["channels must be an integer >= 1, got 0"]),
+    ("fusion.name=nope", [*FIT, "fusion.name=nope"], ["unknown fusion 'nope'", "proposed"]),
+    ("+fusion=nope", ["fit", "+fusion=nope"], ["unknown fusion 'nope'", "early"]),
+    ("+curriculum=nope", ["fit", "+curriculum=nope"], ["unknown curriculum 'nope'", "uncertainty"]),
+    ("+head=nope", ["fit", "+head=nope"], ["unknown head 'nope'", "multiclass"]),
+    ("data=nope", ["fit", "data=nope"], ["unknown data 'nope'", "sim_small"]),
+    ("model=nope", ["fit", "model=nope"], ["unknown model 'nope'", "small"]),
+    ("trainer=nope", ["fit", "trainer=nope"], ["unknown trainer 'nope'", "cpu"]),
+    ("logger=nope", ["fit", "logger=nope"], ["unknown logger 'nope'", "csv"]),
+    ("experiment=nope", ["fit", "experiment=nope"], ["unknown experiment 'nope'", "paper_atg4d"]),
+    ("data.batch_size=0", [*FIT, "data.batch_size=0"], ["batch_size >= 1", "got 0"]),
+    ("data.num_workers=-1", [*FIT, "data.num_workers=-1"], ["num_workers >= 0"]),
+    ("data.num_sweeps=0", [*FIT, "data.num_sweeps=0"], ["num_sweeps >= 1"]),
+    ("data.future_interval=0", [*FIT, "data.future_interval=0"], ["future_interval > 0"]),
+    ("data.sensor=nosuch", [*FIT, "data.sensor=nosuch"], ["data.sensor", "unknown sensor preset 'nosuch'", "hdl32e"]),
+    ("data.sensor.width=0", [*FIT, "data.sensor={name:x,elevations_deg:[1,0],width:0}"], ["data.sensor", "width >= 1"]),
+    ("data.sensor unknown field", [*FIT, "data.sensor={name:x,elevations_deg:[1,0],width:8,beams:2}"],
+     ["data.sensor", "unknown sensor fields ['beams']"]),
+    ("data.augment.rotation_deg=500", [*FIT, "data.augment.rotation_deg=500"], ["rotation_deg must lie in [0, 180]"]),
+    ("data.source.num_scenes.train=0", [*FIT, "data.source.num_scenes.train=0"], ["num_scenes"]),
+    ("data.source.seed=-1", [*FIT, "data.source.seed=-1"], ["seed >= 0"]),
+    ("data.source.workers=0", [*FIT, "data.source.workers=0"], ["workers >= 1"]),
+    ("data=mcap without a root", ["fit", *MCAP, "data=mcap"], ["mcap source needs data.source.root"]),
+    ("data=mcap, root missing", ["fit", *MCAP, "data=mcap", "data.source.root=/nonexistent/logs"],
+     ["/nonexistent/logs is not a folder"]),
+    ("data=nuscenes, root missing", ["fit", "data=nuscenes", "data.root=/nonexistent/nuscenes", "logger=csv"],
+     ["/nonexistent/nuscenes", "not a folder"]),
+    ("model.backbone.channels=0", [*FIT, "model.backbone.channels=0"], ["RangeUNet: channels must be an integer >= 1"]),
+    ("curriculum.epsilon=0", [*FIT, "curriculum.epsilon=0"], ["epsilon must be a finite scale > 0"]),
+    ("evaluation.roi=moon", [*FIT, "evaluation.roi=moon"], ["unknown RoI preset 'moon'", "atg4d"]),
+    ("evaluation.forecast=nope", [*FIT, "evaluation.forecast=nope"], ["evaluation.forecast=nope is not a forecast"]),
+    ("trainer.precision=banana", [*FIT, "trainer.precision=banana"], ["invalid trainer config", "banana"]),
+    ("trainer.max_steps=abc", [*FIT, "trainer.max_steps=abc"], ["invalid trainer config"]),
+    ("trainer.accelerator=tpu9", [*FIT, "trainer.accelerator=tpu9"], ["invalid trainer config", "tpu9"]),
+    ("checkpoint_every_n_steps=-1", [*FIT, "checkpoint_every_n_steps=-1"], ["checkpoint_every_n_steps must be an integer >= 0"]),
+    ("Hydra: could not override", [*FIT, "fusion.chanels=3"], ["Could not override 'fusion.chanels'", "+fusion.chanels=3"]),
+    ("Hydra: could not override a top key", [*FIT, "chkpt_path=x"], ["Could not override 'chkpt_path'"]),
+    ("Hydra: override syntax", [*FIT, "foo==bar"], ["Error parsing override 'foo==bar'"]),
+    ("Hydra: unknown interpolation", [*FIT, "seed=${nosuch}"], ["Interpolation key 'nosuch' not found"]),
+    ("Hydra: delete a missing key", [*FIT, "~data.nosuch"], ["Could not delete", "data.nosuch"]),
+    ("ckpt_path missing", [*FIT, "ckpt_path=/nonexistent/x.ckpt"], ["ckpt_path=/nonexistent/x.ckpt: no such checkpoint file"]),
+    ("validate without ckpt_path", ["validate", *TINY_RUN], ["validate needs a checkpoint"]),
+    ("test ckpt_path=last, no runs", ["test", *TINY_RUN, "ckpt_path=last"], ["no run with checkpoints/last.ckpt"]),
+    ("predict without ckpt_path", ["predict", *TINY_RUN], ["predict needs a checkpoint"]),
+    ("data generate: unknown preset", ["data", "generate", "data=nosuch", "out=gen"], ["unknown data 'nosuch'", "sim_small"]),
+    ("data generate: no out", ["data", "generate"], ["out=DIR"]),
+    ("data generate: not simulated", ["data", "generate", "data=mcap", "out=gen"], ["not simulated"]),
+    ("data generate: bad option", ["data", "generate", "data.source.num_scenes.val=0", "out=gen"], ["num_scenes"]),
+    ("data generate: no subcommand", ["data", "make"], ["lfplatform data generate"]),
+    ("unknown command", ["train"], ["unknown command 'train'", "fit"]),
+    ("plugins: unknown subcommand", ["plugins", "remove"], ["lfplatform plugins list"]),
+]
+
+
+@pytest.mark.parametrize("args,expected", [case[1:] for case in CONFIG_CASES], ids=[case[0] for case in CONFIG_CASES])
+def test_config_mistake_is_one_line_exit_2(cli, tmp_path, args, expected):
+    line = cli(args).one_line_error()
+    for text in expected:
+        assert text in line, line
+    assert not list(tmp_path.glob("outputs/*/checkpoints/*.ckpt"))  # nothing trained
+
+
+def test_verbose_adds_the_traceback_and_keeps_the_line_and_code(cli):
+    for args in ([*FIT, "data.batch_size=0", "--verbose"], ["fit", "+fusion=nope", "--verbose"],
+                 [*FIT, "fusion.chanels=3", "--verbose"]):
+        result = cli(args)
+        assert result.code == 2 and "Traceback" in result.err, result.err[-2000:]
+        assert ": error: " in result.err.strip().splitlines()[-1]
+
+
+def test_a_bug_is_not_reported_as_a_user_error(cli, monkeypatch):
+    from lfplatform.training import commands
+
+    def broken(command, cfg):
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(commands, "run", broken)
+    with pytest.raises(ZeroDivisionError):
+        cli([*FIT])
+
+
+def test_one_line_collapses_worker_tracebacks_and_omegaconf_detail():
+    worker = ("Caught DataConfigError in DataLoader worker process 0.\nOriginal Traceback (most recent call last):\n"
+              '  File "x.py", line 1, in f\n    raise DataConfigError("a.mcap was recorded with sensor x")\n'
+              "lfplatform.data.datamodule.DataConfigError: a.mcap was recorded with sensor x\n")
+    assert one_line(worker) == "a.mcap was recorded with sensor x"
+    assert one_line("Key 'x' is not in struct\n    full_key: a.x\n    object_type=dict") == "Key 'x' is not in struct"
+
+
+# ---------------------------------------------------------------------------------------------- checkpoints
+@pytest.mark.parametrize("command", ["validate", "test", "predict", "fit"])
+def test_a_payload_checkpoint_is_refused_and_runs_nothing(cli, tmp_path, command):
+    marker = tmp_path / PAYLOAD_MARKER
+    planted = write_payload_checkpoint(tmp_path / "evil.ckpt", marker)
+    before = planted.read_bytes()
+    line = cli([command, *TINY_RUN, f"ckpt_path={planted}"]).one_line_error()
+    assert "refused" in line and "posix.system" in line and str(planted) in line
+    assert not marker.exists()
+    assert planted.read_bytes() == before
+    # the payload is real: an unsafe load runs it
+    torch.load(planted, weights_only=False)
+    assert marker.exists()
+
+
+def test_a_payload_planted_as_the_newest_last_ckpt_is_refused(cli, tmp_path):
+    marker = tmp_path / PAYLOAD_MARKER
+    write_payload_checkpoint(tmp_path / "outputs" / "planted" / "checkpoints" / "last.ckpt", marker)
+    for command in ("fit", "validate"):
+        line = cli([command, *TINY_RUN, "ckpt_path=last"]).one_line_error()
+        assert "refused" in line and "planted" in line
+    assert not marker.exists()
+
+
+def test_a_payload_checkpoint_is_refused_by_the_installed_command(tmp_path, dataset_cache):
+    marker = tmp_path / PAYLOAD_MARKER
+    planted = write_payload_checkpoint(tmp_path / "evil.ckpt", marker)
+    result = run_cli(["validate", *TINY_RUN, f"ckpt_path={planted}"], tmp_path, dataset_cache)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-3000:]
+    assert "refused" in result.stderr.strip().splitlines()[-1]
+    assert not marker.exists()
+
+
+def _not_checkpoints(tmp_path: Path) -> dict[str, tuple[Path, str]]:
+    import zipfile
+
+    files = {}
+    text = tmp_path / "notes.txt"
+    text.write_text("not a checkpoint\n")
+    files["a text file"] = (text, "is not a readable PyTorch checkpoint")
+    empty = tmp_path / "empty.ckpt"
+    empty.write_bytes(b"")
+    files["an empty file"] = (empty, "is not a readable PyTorch checkpoint")
+    archive = tmp_path / "archive.ckpt"
+    with zipfile.ZipFile(archive, "w") as stream:
+        stream.writestr("a", "b")
+    files["a zip of something else"] = (archive, "is not a readable PyTorch checkpoint")
+    plain = tmp_path / "list.ckpt"
+    torch.save([1, 2, 3], plain)
+    files["a tensor file that is no checkpoint"] = (plain, "is not an lfplatform checkpoint (no state_dict)")
+    foreign = tmp_path / "foreign.ckpt"
+    torch.save({"state_dict": {"w": torch.zeros(1)}}, foreign)
+    files["another program's checkpoint"] = (foreign, "is not an lfplatform checkpoint (no run config)")
+    return files
+
+
+def test_files_that_are_no_checkpoint_are_refused(cli, tmp_path):
+    for what, (path, expected) in _not_checkpoints(tmp_path).items():
+        line = cli(["validate", *TINY_RUN, f"ckpt_path={path}"]).one_line_error()
+        assert expected in line and str(path) in line, (what, line)
+
+
+def test_weights_without_training_state_cannot_be_resumed(cli, tmp_path):
+    path = tmp_path / "weights.ckpt"
+    torch.save({"state_dict": {}, "hyper_parameters": {"config": {}}}, path)
+    line = cli([*FIT, f"ckpt_path={path}"]).one_line_error()
+    assert "no training state to resume" in line
+
+
+def test_load_checkpoint_reads_plain_containers_only(tmp_path):
+    from lfplatform.training.commands import load_checkpoint
+
+    good = tmp_path / "good.ckpt"
+    torch.save({"state_dict": {"w": torch.ones(2)}, "hyper_parameters": {"config": {"data": {"sensor": "small"}}}}, good)
+    assert load_checkpoint(good)["hyper_parameters"]["config"]["data"]["sensor"] == "small"
+    with pytest.raises(CheckpointError, match="refused"):
+        load_checkpoint(write_payload_checkpoint(tmp_path / "bad.ckpt", tmp_path / PAYLOAD_MARKER))
+    assert issubclass(CheckpointError, UserError)
+    assert not (tmp_path / PAYLOAD_MARKER).exists()
+
+
+# ---------------------------------------------------------------------------------------------- last.ckpt
+class _WorseningModel:
+    """A BoringModel whose val/loss rises at every validation (so the best checkpoint stays the first)."""
+
+    @staticmethod
+    def make():
+        from lightning.pytorch.demos.boring_classes import BoringModel
+
+        class Worsening(BoringModel):
+            validations = 0
+
+            def on_validation_epoch_end(self) -> None:
+                type(self).validations += 1
+                self.log("val/loss", float(self.validations))
+
+        return Worsening()
+
+
+class _KillAtStep:
+    """Stands for kill -9: raises at the start of optimiser step ``step``."""
+
+    def __new__(cls, step: int):
+        from lightning.pytorch.callbacks import Callback
+
+        class Kill(Callback):
+            def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+                if trainer.global_step == step:
+                    raise RuntimeError("killed")
+
+        return Kill()
+
+
+def _fit_until_killed(tmp_path: Path, kill_at: int, val_every: int, every_n_steps: int | None) -> dict:
+    import lightning as L
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    from lfplatform.training.checkpointing import LastCheckpoint
+
+    checkpoints = tmp_path / "checkpoints"
+    trainer = L.Trainer(
+        default_root_dir=str(tmp_path), max_steps=20, val_check_interval=val_every, check_val_every_n_epoch=None,
+        limit_val_batches=1, num_sanity_val_steps=0, logger=False, enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=[ModelCheckpoint(dirpath=str(checkpoints), filename="best-{step}", monitor="val/loss", mode="min",
+                                   save_top_k=1, save_last=False),
+                   LastCheckpoint(checkpoints, every_n_steps=every_n_steps), _KillAtStep(kill_at)],
+    )
+    with pytest.raises(RuntimeError, match="killed"):
+        trainer.fit(_WorseningModel.make())
+    assert not list(checkpoints.glob(".*.partial"))
+    return torch.load(checkpoints / "last.ckpt", weights_only=True)
+
+
+def test_last_ckpt_is_the_latest_validation_even_when_val_loss_got_worse(tmp_path):
+    # validations at 3, 6, 9 (val/loss 1, 2, 3), killed at step 10: resume from 9, not from 3
+    assert _fit_until_killed(tmp_path, kill_at=10, val_every=3, every_n_steps=None)["global_step"] == 9
+
+
+def test_last_ckpt_every_n_steps(tmp_path):
+    assert _fit_until_killed(tmp_path, kill_at=5, val_every=100, every_n_steps=2)["global_step"] == 4
+
+
+def test_checkpoint_every_n_steps_must_be_a_count():
+    from lfplatform.training.checkpointing import LastCheckpoint
+
+    with pytest.raises(ValueError, match="checkpoint_every_n_steps"):
+        LastCheckpoint("x", every_n_steps=-2)
