@@ -331,3 +331,257 @@ def test_checkpoint_every_n_steps_must_be_a_count():
 
     with pytest.raises(ValueError, match="checkpoint_every_n_steps"):
         LastCheckpoint("x", every_n_steps=-2)
+
+
+# ---------------------------------------------------------------------------------------------- scenes and logs
+def _logs_config(root: Path, sensor, **overrides) -> dict:
+    cfg = {"sensor": sensor.to_dict(), "num_sweeps": 3, "future_steps": 2, "future_interval": 0.3, "batch_size": 64,
+           "num_workers": 0, "augment": {"enabled": False},
+           "source": {"name": "mcap", "root": str(root), "splits": {s: f"{s}/*.mcap" for s in ("train", "val", "test")}}}
+    cfg.update(overrides)
+    return cfg
+
+
+def _write(root: Path, split: str, name: str, scene) -> Path:
+    from lfplatform.data.mcap_io import write_scene
+
+    (root / split).mkdir(parents=True, exist_ok=True)
+    return write_scene(scene, root / split / name)
+
+
+def test_a_log_recorded_with_another_sensor_is_refused_naming_both(tmp_path):
+    from lfplatform.data import LaserFlowDataModule
+    from lfplatform.data.datamodule import DataConfigError
+    from test_samples import SENSOR, make_scene
+
+    narrow = make_scene("narrow")
+    narrow.sensor = dataclasses.replace(SENSOR, name="narrow", width=360)
+    path = _write(tmp_path, "val", "narrow.mcap", narrow)
+    for split in ("val", "train"):  # refused in training too: every range image would be wrong
+        if split == "train":
+            _write(tmp_path, "train", "narrow.mcap", narrow)
+        with pytest.raises(DataConfigError) as caught:
+            LaserFlowDataModule.from_config(_logs_config(tmp_path, SENSOR))._dataset(split)
+        message = str(caught.value)
+        assert "360 columns" in message and "720 columns" in message and "lfplatform.sensor" in message
+        assert "narrow" in message and "data.sensor=" in message
+    assert path.name in message
+    # the log's own sensor as data.sensor is accepted
+    assert len(LaserFlowDataModule.from_config(_logs_config(tmp_path, narrow.sensor))._dataset("val")) > 0
+
+
+def test_a_log_of_a_preset_sensor_names_the_preset(tmp_path):
+    from lfplatform.data import LaserFlowDataModule
+    from lfplatform.data.datamodule import DataConfigError
+    from lfplatform.data.sensor import SensorSpec
+    from test_samples import SENSOR, make_scene
+
+    scene = make_scene("as_hdl32e")
+    scene.sensor = SensorSpec.preset("hdl32e")
+    _write(tmp_path, "val", "a.mcap", scene)
+    with pytest.raises(DataConfigError, match="set data.sensor=hdl32e"):
+        LaserFlowDataModule.from_config(_logs_config(tmp_path, SENSOR))._dataset("val")
+
+
+def _scene_with_ring(name: str, ring_value: int):
+    from test_samples import make_scene
+
+    scene = make_scene(name)
+    for sweep in scene.sweeps:
+        sweep.ring = np.full(len(sweep.points), ring_value, dtype=np.int16)
+    return scene
+
+
+def test_an_out_of_range_ring_skips_the_scene_in_training_and_fails_evaluation(tmp_path, caplog):
+    from lfplatform.data import LaserFlowDataModule
+    from lfplatform.data.datamodule import SceneLoadError
+    from test_samples import SENSOR
+
+    _write(tmp_path, "train", "good.mcap", _scene_with_ring("good", 3))
+    bad = _write(tmp_path, "train", "bad.mcap", _scene_with_ring("bad", SENSOR.height + 4))
+    _write(tmp_path, "val", "bad.mcap", _scene_with_ring("bad", SENSOR.height + 4))
+    dm = LaserFlowDataModule.from_config(_logs_config(tmp_path, SENSOR))
+    with caplog.at_level(logging.WARNING):
+        train = dm._dataset("train")
+    assert train.skipped == 1 and str(bad) in caplog.text and f"ring index {SENSOR.height + 4}" in caplog.text
+    assert {train.paths[i].name for i in train.scene_ids} == {"good.mcap"}
+    batch = next(iter(dm.train_dataloader()))  # trains on the rest
+    assert batch.batch_size == len(train)
+    with pytest.raises(SceneLoadError, match=r"ring index 25 outside \[0, 21\)"):
+        dm._dataset("val")
+
+
+def test_two_logs_with_one_scene_name_are_an_error_not_a_merge(tmp_path):
+    from lfplatform.data import LaserFlowDataModule
+    from lfplatform.data.datamodule import DataConfigError
+    from test_samples import SENSOR, make_scene
+
+    first = _write(tmp_path, "val", "a.mcap", make_scene("drive"))
+    second = _write(tmp_path, "val", "b.mcap", make_scene("drive"))
+    with pytest.raises(DataConfigError) as caught:
+        LaserFlowDataModule.from_config(_logs_config(tmp_path, SENSOR))._dataset("val")
+    assert str(first) in str(caught.value) and str(second) in str(caught.value) and "'drive'" in str(caught.value)
+    # predict over the split too
+    dm = LaserFlowDataModule.from_config(_logs_config(tmp_path, SENSOR))
+    dm.predict_split = "val"
+    with pytest.raises(DataConfigError, match="share frame ids"):
+        list(dm.predict_scenes())
+
+
+def test_two_lazily_indexed_scenes_with_one_name_are_an_error(tmp_path):
+    from lfplatform.data.datamodule import DataConfigError, SceneSampleDataset
+    from lfplatform.data.mcap_io import read_scene
+    from lfplatform.data.samples import SampleBuilder
+    from test_samples import SENSOR, make_scene
+
+    paths = [_write(tmp_path, "val", f"{i}.mcap", make_scene("same")) for i in range(2)]
+    builder = SampleBuilder(SENSOR, num_sweeps=3, future_steps=2, future_interval=0.3)
+    dataset = SceneSampleDataset(paths, read_scene, builder, num_sweeps=lambda path: 12)
+    dataset[0]
+    with pytest.raises(DataConfigError, match="both hold scene 'same'"):
+        dataset[len(dataset) - 1]
+
+
+def test_no_samples_because_every_scene_failed_names_the_cause(tmp_path):
+    from lfplatform.data import LaserFlowDataModule
+    from lfplatform.data.datamodule import DataConfigError
+    from test_samples import SENSOR
+
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train" / "0.mcap").write_bytes(b"\x89MCAP0\r\n truncated")
+    (tmp_path / "train" / "1.mcap").write_bytes(b"not an mcap")
+    with pytest.raises(DataConfigError) as caught:
+        LaserFlowDataModule.from_config(_logs_config(tmp_path, SENSOR))._dataset("train")
+    message = str(caught.value)
+    assert "2 of 2 scene(s) failed to load" in message and "0.mcap" in message and "longer scenes" not in message
+
+
+# ---------------------------------------------------------------------------------------------- generated datasets
+TINY_SIM = {"num_sweeps": 4, "warmup_s": 0.5, "num_vehicles": 3, "num_parked": 2, "num_pedestrians": 2,
+            "num_bicycles": 1, "num_buildings": 4, "num_walls": 1, "num_poles": 2}
+
+
+def _sim_options(seed: int = 3, **overrides) -> dict:
+    return {"seed": seed, "workers": 1, "num_scenes": {"train": 2, "val": 1, "test": 1}, "sim": dict(TINY_SIM),
+            **overrides}
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_generate_into_a_folder_made_with_other_options_is_refused_and_leaves_it_intact(tmp_path):
+    from lfplatform.data.datamodule import resolve_sensor
+    from lfplatform.sources.mcap import SourceConfigError
+    from lfplatform.sources.simulator import generate_dataset
+
+    out, sensor = tmp_path / "dataset", resolve_sensor("small")
+    stats: dict = {}
+    generate_dataset(_sim_options(seed=0), sensor, out, stats=stats)
+    assert stats == {"simulated": 4, "scenes": 4}
+    before = _tree(out)
+    with pytest.raises(SourceConfigError, match=r"other options \(seed: 0 in the folder, 1 asked for\)"):
+        generate_dataset(_sim_options(seed=1), sensor, out)
+    with pytest.raises(SourceConfigError, match="num_scenes.train: 2 in the folder, 3 asked for"):
+        generate_dataset(_sim_options(seed=0, num_scenes={"train": 3, "val": 1, "test": 1}), sensor, out)
+    with pytest.raises(SourceConfigError, match="sensor"):
+        generate_dataset(_sim_options(seed=0), resolve_sensor("small256"), out)
+    assert _tree(out) == before
+    # the same options again: nothing simulated, nothing changed
+    stats.clear()
+    generate_dataset(_sim_options(seed=0), sensor, out, stats=stats)
+    assert stats["simulated"] == 0 and _tree(out) == before
+
+
+def test_a_killed_generation_with_other_options_is_not_mixed_in(tmp_path, monkeypatch):
+    import lfplatform.sources.simulator as simulator
+    from lfplatform.data.datamodule import resolve_sensor
+    from lfplatform.sources.mcap import SourceConfigError
+
+    out, sensor = tmp_path / "dataset", resolve_sensor("small")
+    real_write = simulator.write_scene
+    written = []
+
+    def killed_after_one(scene, path, **kwargs):
+        if written:
+            raise KeyboardInterrupt  # stands for kill -9 after the first scene
+        written.append(path)
+        return real_write(scene, path, **kwargs)
+
+    monkeypatch.setattr(simulator, "write_scene", killed_after_one)
+    with pytest.raises(KeyboardInterrupt):
+        simulator.generate_dataset(_sim_options(seed=0), sensor, out)
+    monkeypatch.setattr(simulator, "write_scene", real_write)
+    assert len(list(out.rglob("*.mcap"))) == 1 and (out / "config.json").is_file()
+    with pytest.raises(SourceConfigError, match="seed: 0 in the folder, 1 asked for"):
+        simulator.generate_dataset(_sim_options(seed=1), sensor, out)
+    stats: dict = {}
+    simulator.generate_dataset(_sim_options(seed=0), sensor, out, stats=stats)  # the same options resume it
+    assert stats["simulated"] == 3 and len(list(out.rglob("*.mcap"))) == 4
+
+
+def test_generate_into_a_folder_of_other_files_is_refused(tmp_path):
+    from lfplatform.data.datamodule import resolve_sensor
+    from lfplatform.sources.mcap import SourceConfigError
+    from lfplatform.sources.simulator import generate_dataset
+
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.tex").write_text("keep me")
+    with pytest.raises(SourceConfigError, match=r"not empty and holds no lfplatform dataset .*thesis.tex"):
+        generate_dataset(_sim_options(), resolve_sensor("small"), tmp_path / "mine")
+    assert _tree(tmp_path / "mine") == {"thesis.tex": b"keep me"}
+
+
+def test_data_generate_command_refuses_other_options_in_one_line(cli, tmp_path):
+    out = tmp_path / "gen"
+    args = ["data", "generate", "data.source.num_scenes.train=1", "data.source.num_scenes.val=1",
+            "data.source.num_scenes.test=1", "data.source.sim.num_sweeps=4", "data.source.workers=1", f"out={out}"]
+    first = cli(args)
+    assert first.code == 0 and "3 of 3 scenes simulated" in first.out, first.err[-2000:]
+    again = cli(args)
+    assert again.code == 0 and "already complete" in again.out
+    line = cli([*args, "data.source.seed=7"]).one_line_error()
+    assert "other options" in line and "seed" in line
+
+
+def _cached_source(cache: Path):
+    from lfplatform.data.datamodule import resolve_sensor
+    from lfplatform.registry import SOURCE
+
+    return SOURCE.get("simulator")(**_sim_options(), cache_dir=str(cache), sensor=resolve_sensor("small"))
+
+
+def test_a_truncated_cached_scene_is_named_and_simulated_again(tmp_path, caplog):
+    from lfplatform.data.mcap_io import read_scene
+
+    source = _cached_source(tmp_path)
+    paths = source.scenes("val") + source.scenes("train")
+    intact = {p: p.read_bytes() for p in paths}
+    victim = paths[1]
+    victim.write_bytes(intact[victim][: len(intact[victim]) // 2])  # a truncated file, size now wrong
+    with caplog.at_level(logging.WARNING):
+        again = _cached_source(tmp_path).scenes("train")
+    assert str(victim) in caplog.text and "simulating it again" in caplog.text
+    assert [p.read_bytes() for p in again] == [intact[p] for p in again]  # deterministic: the same scene back
+    assert len(read_scene(victim, sensor=source.sensor).sweeps) == 4
+
+
+def test_a_corrupt_cached_scene_of_the_recorded_size_is_repaired_when_loaded(tmp_path, caplog):
+    source = _cached_source(tmp_path)
+    (path,) = source.scenes("val")
+    intact = path.read_bytes()
+    path.write_bytes(b"\0" * len(intact))  # same size, unreadable
+    with caplog.at_level(logging.WARNING):
+        scene = _cached_source(tmp_path).load(path)
+    assert str(path) in caplog.text and "damaged" in caplog.text
+    assert len(scene.sweeps) == 4 and path.read_bytes() == intact
+    manifest = json.loads((path.parent / "manifest.json").read_text())
+    assert manifest["sizes"] == [len(intact)]
+
+
+def test_a_deleted_cached_scene_is_simulated_again(tmp_path):
+    source = _cached_source(tmp_path)
+    paths = source.scenes("train")
+    intact = paths[0].read_bytes()
+    paths[0].unlink()
+    assert _cached_source(tmp_path).scenes("train") == paths and paths[0].read_bytes() == intact

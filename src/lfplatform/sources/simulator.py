@@ -24,6 +24,7 @@ import fcntl
 import hashlib
 import json
 import logging
+import os
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -83,28 +84,34 @@ class _SimulatedDataset:
         self.root.mkdir(parents=True, exist_ok=True)
         wanted = json.loads(json.dumps(self.description, sort_keys=True))
         config_path = self.root / CONFIG
-        with open(self.root / ".config.lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            if config_path.is_file():
-                try:
-                    recorded = json.loads(config_path.read_text())
-                except (OSError, ValueError) as exc:
-                    raise SourceConfigError(
-                        f"{config_path} is unreadable ({exc}); delete the folder {self.root} and generate it again"
-                    ) from exc
-                if recorded != wanted:
-                    raise SourceConfigError(
-                        f"{self.root} holds a dataset made with other options ({_differences(recorded, wanted)}); "
-                        "write it to a new or empty folder, or delete this one first"
-                    )
-                return
-            foreign = sorted(p.name for p in self.root.iterdir() if not _is_generation_leftover(p))
-            if foreign:
+        folder = os.open(self.root, os.O_RDONLY)  # the lock is on the folder itself: nothing is left in it
+        try:
+            fcntl.flock(folder, fcntl.LOCK_EX)
+            self._check_folder_locked(wanted, config_path)
+        finally:
+            os.close(folder)
+
+    def _check_folder_locked(self, wanted: Any, config_path: Path) -> None:
+        if config_path.is_file():
+            try:
+                recorded = json.loads(config_path.read_text())
+            except (OSError, ValueError) as exc:
                 raise SourceConfigError(
-                    f"{self.root} is not empty and holds no lfplatform dataset (no {CONFIG}; found "
-                    f"{', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); choose a new or empty folder"
+                    f"{config_path} is unreadable ({exc}); delete the folder {self.root} and generate it again"
+                ) from exc
+            if recorded != wanted:
+                raise SourceConfigError(
+                    f"{self.root} holds a dataset made with other options ({_differences(recorded, wanted)}); "
+                    "write it to a new or empty folder, or delete this one first"
                 )
-            write_text_atomic(config_path, json.dumps(self.description, indent=1, sort_keys=True))
+            return
+        foreign = sorted(p.name for p in self.root.iterdir() if not _is_generation_leftover(p))
+        if foreign:
+            raise SourceConfigError(
+                f"{self.root} is not empty and holds no lfplatform dataset (no {CONFIG}; found "
+                f"{', '.join(foreign[:3])}{', ...' if len(foreign) > 3 else ''}); choose a new or empty folder"
+            )
+        write_text_atomic(config_path, json.dumps(self.description, indent=1, sort_keys=True))
 
     def ensure(self, split: str) -> dict[str, Any]:
         """The split's manifest, generating the split first when it is incomplete and simulating again the
