@@ -585,3 +585,32 @@ def test_a_deleted_cached_scene_is_simulated_again(tmp_path):
     intact = paths[0].read_bytes()
     paths[0].unlink()
     assert _cached_source(tmp_path).scenes("train") == paths and paths[0].read_bytes() == intact
+
+
+# ---------------------------------------------------------------------------------------------- a trained run
+@pytest.mark.slow
+def test_a_trained_run_loads_safely_and_refuses_damaged_or_mismatched_checkpoints(cli, tmp_path):
+    fit = cli(["fit", *TINY_RUN, "trainer.max_steps=4", "trainer.val_check_interval=2", "checkpoint_every_n_steps=1",
+               "run_name=run"])
+    assert fit.code == 0, fit.err[-3000:]
+    last = tmp_path / "outputs" / "run" / "checkpoints" / "last.ckpt"
+    checkpoint = torch.load(last, weights_only=True)  # the project's own checkpoints hold plain containers only
+    assert checkpoint["global_step"] == 4 and isinstance(checkpoint["hyper_parameters"]["config"], dict)
+    assert not list(last.parent.glob(".*.partial"))
+
+    truncated = tmp_path / "truncated.ckpt"
+    truncated.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
+    line = cli(["validate", *TINY_RUN, f"ckpt_path={truncated}"]).one_line_error()
+    assert "is not a readable PyTorch checkpoint" in line and "truncated" in line
+
+    line = cli(["validate", *TINY_RUN, "+fusion=early", f"ckpt_path={last}"]).one_line_error()
+    assert "weights do not fit the model" in line
+    line = cli(["predict", *TINY_RUN, "+fusion=early", f"ckpt_path={last}", "output=p.mcap"]).one_line_error()
+    assert "weights do not fit the model" in line
+    line = cli(["predict", *TINY_RUN, f"ckpt_path={last}", "output=p.txt"]).one_line_error()
+    assert "name the file *.mcap" in line
+    assert torch.load(last, weights_only=True)["global_step"] == 4  # untouched by the failed commands
+
+    resumed = cli(["fit", *TINY_RUN, "trainer.max_steps=5", f"ckpt_path={last}", "run_name=resumed"])
+    assert resumed.code == 0, resumed.err[-3000:]
+    assert torch.load(tmp_path / "outputs" / "resumed" / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 5

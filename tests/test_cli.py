@@ -93,14 +93,14 @@ def test_fit_resume_validate_test_predict(tmp_path, dataset_cache):
     assert (run_dir / "results_val.md").is_file() and (run_dir / "results_val.json").is_file()
     assert "| AP" in fit.stdout or "AP (" in fit.stdout
     assert list((run_dir / "wandb").glob("offline-run-*")), "wandb offline run directory missing"
-    assert torch.load(run_dir / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 4
+    assert torch.load(run_dir / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 4
 
     resumed = run_cli(["fit", *TINY_RUN, "ckpt_path=last", "trainer.max_steps=6", "run_name=second"], tmp_path,
                       dataset_cache)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "resuming from" in resumed.stdout + resumed.stderr
     second = tmp_path / "outputs" / "second" / "checkpoints" / "last.ckpt"
-    assert torch.load(second, weights_only=False)["global_step"] == 6
+    assert torch.load(second, weights_only=True)["global_step"] == 6
 
     for command, stage in (("validate", "val"), ("test", "test")):
         result = run_cli([command, *TINY_RUN, f"ckpt_path={second}", f"run_name={command}"], tmp_path, dataset_cache)
