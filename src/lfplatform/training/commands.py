@@ -134,6 +134,7 @@ def build_datamodule(cfg: DictConfig):
 def build_module(cfg: DictConfig, datamodule) -> "LaserFlowModule":
     from lfplatform.losses import LaserFlowLoss
     from lfplatform.model.network import build_network
+    from lfplatform.model.runtime import RuntimeConfig, configure_network
     from lfplatform.registry import CURRICULUM
     from lfplatform.training.module import LaserFlowModule
 
@@ -149,6 +150,9 @@ def build_module(cfg: DictConfig, datamodule) -> "LaserFlowModule":
         num_time_steps=datamodule.time_steps,
         sensor=datamodule.sensor,
     )
+    runtime = RuntimeConfig.from_config(_container(cfg.trainer).get("runtime"))  # speed only: format, threads
+    configure_network(network, runtime)
+    datamodule.loader_worker_nice = runtime.loader_nice
     curriculum = CURRICULUM.get(curriculum_cfg.pop("name"))(num_time_steps=datamodule.time_steps, **curriculum_cfg)
     loss = LaserFlowLoss(**model_cfg["loss"])
     return LaserFlowModule(
@@ -192,6 +196,11 @@ def _wandb_account_configured() -> bool:
     return netrc.is_file() and "api.wandb.ai" in netrc.read_text(errors="ignore")
 
 
+# Trainer options that are step or epoch counts (Lightning's own message for a string is a bare TypeError).
+_TRAINER_COUNTS = {"max_steps", "min_steps", "max_epochs", "min_epochs", "log_every_n_steps", "accumulate_grad_batches",
+                   "num_sanity_val_steps", "check_val_every_n_epoch", "num_nodes"}
+
+
 def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
     from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichModelSummary, RichProgressBar
 
@@ -222,6 +231,11 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
             RichModelSummary(max_depth=2),
         ]
     trainer_kwargs = dict(_container(cfg.trainer))
+    trainer_kwargs.pop("runtime", None)  # not a Trainer argument: applied to the network by build_module
+    for key in _TRAINER_COUNTS & set(trainer_kwargs):
+        value = trainer_kwargs[key]
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+            raise ConfigValueError(f"trainer.{key} must be an integer (or null), got {value!r}")
     try:
         return L.Trainer(
             default_root_dir=str(run_dir),
