@@ -123,15 +123,26 @@ def _run_hydra(command: str) -> None:
     import hydra
     from omegaconf import DictConfig
 
+    failed: list[BaseException] = []
+
     @hydra.main(config_path=_config_dir(), config_name="lfplatform", version_base="1.3")
     def app(cfg: DictConfig) -> None:
         from lfplatform.training import commands
 
-        commands.run(command, cfg)
+        try:
+            commands.run(command, cfg)
+        except Exception as error:
+            if user_error_message(error) is None:
+                raise
+            # Kept from Hydra (which would print "Error executing job with overrides: ..." before it) and raised
+            # below, once Hydra has finished; in a multirun the other jobs still run, as Hydra does on failure.
+            failed.append(error)
 
     # Hydra re-raises instead of printing a shortened traceback itself: main() reports what it raised.
     os.environ["HYDRA_FULL_ERROR"] = "1"
     app()
+    if failed:
+        raise failed[0]
 
 
 def user_error_message(error: BaseException) -> str | None:
