@@ -56,7 +56,7 @@ class Result:
         assert self.code == 2, (self.code, self.err[-3000:])
         assert "Traceback" not in self.err, self.err[-3000:]
         lines = [line for line in self.err.strip().splitlines() if line.strip()]
-        errors = [line for line in lines if ": error: " in line]
+        errors = [line for line in lines if "error" in line.lower()]
         assert len(errors) == 1 and errors[0] == lines[-1], self.err[-3000:]
         return lines[-1]
 
