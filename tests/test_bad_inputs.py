@@ -135,6 +135,11 @@ CONFIG_CASES = [
     ("Hydra: override syntax", [*FIT, "foo==bar"], ["Error parsing override 'foo==bar'"]),
     ("Hydra: unknown interpolation", [*FIT, "seed=${nosuch}"], ["Interpolation key 'nosuch' not found"]),
     ("Hydra: delete a missing key", [*FIT, "~data.nosuch"], ["Could not delete", "data.nosuch"]),
+    ("+foo=1", [*FIT, "+foo=1"], ["+foo=1 adds a key that nothing reads", "the config has no 'foo'"]),
+    ("+evaluation.rooi=atg4d", [*FIT, "+evaluation.rooi=atg4d"], ["evaluation has no 'rooi'", "did you mean evaluation.roi?"]),
+    ("+fusion.chanels=3", [*FIT, "+fusion.chanels=3"], ["fusion has no 'chanels'", "fusion.channels"]),
+    ("+data.sensor.width=3", [*FIT, "+data.sensor.width=3"], ["data.sensor is a value, not a section"]),
+    ("+seed.x=1", [*FIT, "+model.nosuch.deep=1"], ["model has no 'nosuch'"]),
     ("ckpt_path missing", [*FIT, "ckpt_path=/nonexistent/x.ckpt"], ["ckpt_path=/nonexistent/x.ckpt: no such checkpoint file"]),
     ("validate without ckpt_path", ["validate", *TINY_RUN], ["validate needs a checkpoint"]),
     ("test ckpt_path=last, no runs", ["test", *TINY_RUN, "ckpt_path=last"], ["no run with checkpoints/last.ckpt"]),
@@ -155,6 +160,13 @@ def test_config_mistake_is_one_line_exit_2(cli, tmp_path, args, expected):
     for text in expected:
         assert text in line, line
     assert not list(tmp_path.glob("outputs/*/checkpoints/*.ckpt"))  # nothing trained
+
+
+def test_added_keys_that_are_read_are_accepted(cli):
+    # +trainer.* goes to Lightning (which checks it), ++ forces an addition, group choices are not keys
+    # (validate without a checkpoint fails only after the config, data, model and trainer are built)
+    line = cli(["validate", *TINY_RUN, "+trainer.limit_test_batches=2", "++extra_note=x", "+fusion=early"]).one_line_error()
+    assert "validate needs a checkpoint" in line
 
 
 def test_verbose_adds_the_traceback_and_keeps_the_line_and_code(cli):
@@ -598,6 +610,8 @@ def test_a_trained_run_loads_safely_and_refuses_damaged_or_mismatched_checkpoint
     checkpoint = torch.load(last, weights_only=True)  # the project's own checkpoints hold plain containers only
     assert checkpoint["global_step"] == 4 and isinstance(checkpoint["hyper_parameters"]["config"], dict)
     assert not list(last.parent.glob(".*.partial"))
+    metrics = (tmp_path / "outputs" / "run" / "metrics_val.json").read_text()
+    json.loads(metrics, parse_constant=lambda name: pytest.fail(f"bare {name} in metrics_val.json"))
 
     truncated = tmp_path / "truncated.ckpt"
     truncated.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
@@ -615,3 +629,11 @@ def test_a_trained_run_loads_safely_and_refuses_damaged_or_mismatched_checkpoint
     resumed = cli(["fit", *TINY_RUN, "trainer.max_steps=5", f"ckpt_path={last}", "run_name=resumed"])
     assert resumed.code == 0, resumed.err[-3000:]
     assert torch.load(tmp_path / "outputs" / "resumed" / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 5
+
+
+def test_metrics_files_are_strict_json():
+    from lfplatform.training.commands import strict_json
+
+    text = strict_json({"AP/vehicle": float("nan"), "l2": float("inf"), "n": 3, "t": torch.tensor(0.5), "x": [float("-inf")]})
+    assert json.loads(text, parse_constant=lambda name: pytest.fail(f"bare {name}")) == {
+        "AP/vehicle": None, "l2": None, "n": 3, "t": 0.5, "x": [None]}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import logging
 import os
 import pickle
@@ -16,6 +17,7 @@ import lightning as L
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from lfplatform.atomic_files import write_text_atomic
 from lfplatform.errors import CheckpointError, UserError
 
 log = logging.getLogger("lfplatform")
@@ -248,6 +250,23 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
         raise ConfigValueError(f"invalid trainer config: {err}".replace("\n", " ")) from err
 
 
+def strict_json(values: Any) -> str:
+    """JSON that any parser reads: NaN and infinities (a metric with nothing to score) become null."""
+
+    def clean(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {str(k): clean(v) for k, v in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [clean(v) for v in value]
+        if isinstance(value, torch.Tensor) and value.numel() == 1:
+            value = value.item()
+        if isinstance(value, float) and not math.isfinite(value):
+            return None
+        return value
+
+    return json.dumps(clean(values), indent=2, sort_keys=True, allow_nan=False)
+
+
 def report_results(cfg: DictConfig, trainer: L.Trainer, module, stage: str, run_dir: Path) -> None:
     """Save every metric (metrics_<stage>.json) and the calibration curves (calibration_<stage>.json), log the
     paper-style table to the dashboard, write it (results_<stage>.md / .json) and print it with the run directory."""
@@ -258,7 +277,7 @@ def report_results(cfg: DictConfig, trainer: L.Trainer, module, stage: str, run_
     times = tuple(float(t) for t in cfg.evaluation.forecast_times)
     iou = {name: float(cfg.evaluation.ap_iou.get(name, 0.5)) for name in classes}
     metrics = module.last_metrics
-    (run_dir / f"metrics_{stage}.json").write_text(json.dumps(metrics, indent=2, sort_keys=True, allow_nan=True))
+    write_text_atomic(run_dir / f"metrics_{stage}.json", strict_json(metrics))
     write_calibration(run_dir / f"calibration_{stage}.json", module.last_calibration, module.future_interval)
     log_results_table(trainer.loggers, stage, metrics, classes, times, step=trainer.global_step, iou_thresholds=iou)
     # Last: `lfplatform ablate` takes an existing results_<stage>.json as "this step finished".
@@ -281,7 +300,59 @@ def _checkpoint_fits(checkpoint: Path | None):
         ) from exc
 
 
+# Sections whose added keys are checked elsewhere: Lightning validates the Trainer's keyword arguments.
+_OPEN_SECTIONS = ("trainer.",)
+
+
+def check_added_keys(overrides: list[str]) -> None:
+    """Refuse ``+key=value`` overrides that add a key nothing reads (``+foo=1``, ``+evaluation.rooi=atg4d``): the
+    key must exist in the config composed without them, or lie in a section that checks its own keys
+    (``trainer``); group choices (``+fusion=early``) and forced additions (``++key=value``) are not checked.
+    Raises ConfigValueError naming the near matches. Needs a running Hydra app (it composes the config)."""
+    import difflib
+
+    from hydra import compose
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from lfplatform.cli import APPENDED_GROUPS, _config_dir
+
+    groups = {p.name for p in Path(_config_dir()).iterdir() if p.is_dir()} | set(APPENDED_GROUPS)
+    parsed = OverridesParser.create().parse_overrides(list(overrides))
+    added = [o for o in parsed if o.is_add() and not o.is_force_add() and "/" not in o.key_or_group
+             and o.key_or_group not in groups and not o.key_or_group.startswith(("hydra.", *_OPEN_SECTIONS))]
+    if not added:
+        return
+    reference = compose(config_name="lfplatform", overrides=[o.input_line for o in parsed if o not in added])
+    for override in added:
+        key = override.key_or_group
+        if OmegaConf.select(reference, key, default=_ABSENT) is not _ABSENT:
+            continue
+        parts = key.split(".")
+        node, depth = reference, 0
+        while depth < len(parts) - 1 and isinstance(node, DictConfig) and parts[depth] in node:
+            node, depth = node[parts[depth]], depth + 1
+        where = ".".join(parts[:depth]) or "the config"
+        if not isinstance(node, DictConfig):
+            raise ConfigValueError(f"{override.input_line}: {where} is a value, not a section; drop the +")
+        keys = sorted(str(k) for k in node.keys())
+        near = difflib.get_close_matches(parts[depth], keys, n=3, cutoff=0.6)
+        hint = f"did you mean {', '.join('.'.join(parts[:depth] + [n]) for n in near)}?" if near else (
+            f"its keys are {', '.join(keys[:12])}{', ...' if len(keys) > 12 else ''}")
+        raise ConfigValueError(
+            f"{override.input_line} adds a key that nothing reads: {where} has no '{parts[depth]}' ({hint}); "
+            "set an existing key without the + (or ++ to add it anyway)"
+        )
+
+
+_ABSENT = object()
+
+
 def run(command: str, cfg: DictConfig) -> None:
+    if command != "data generate":
+        from hydra.core.hydra_config import HydraConfig
+
+        if HydraConfig.initialized():
+            check_added_keys(list(HydraConfig.get().overrides.task))
     if command == "data generate":
         return generate_data(cfg)
     if "fusion" not in cfg or "curriculum" not in cfg or "head" not in cfg:
