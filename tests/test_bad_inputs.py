@@ -140,6 +140,9 @@ CONFIG_CASES = [
     ("+fusion.chanels=3", [*FIT, "+fusion.chanels=3"], ["fusion has no 'chanels'", "fusion.channels"]),
     ("+data.sensor.width=3", [*FIT, "+data.sensor.width=3"], ["data.sensor is a value, not a section"]),
     ("+seed.x=1", [*FIT, "+model.nosuch.deep=1"], ["model has no 'nosuch'"]),
+    ("run_name=../..", [*FIT, "run_name=../.."], ["run_name=../..: a run name is one folder name under output_root"]),
+    ("run_name=/tmp/x", [*FIT, "run_name=/tmp/x"], ["a run name is one folder name"]),
+    ("run_name=ok,..", ["fit", "-m", *TINY_RUN, "run_name=ok,.."], ["a run name is one folder name"]),
     ("ckpt_path missing", [*FIT, "ckpt_path=/nonexistent/x.ckpt"], ["ckpt_path=/nonexistent/x.ckpt: no such checkpoint file"]),
     ("validate without ckpt_path", ["validate", *TINY_RUN], ["validate needs a checkpoint"]),
     ("test ckpt_path=last, no runs", ["test", *TINY_RUN, "ckpt_path=last"], ["no run with checkpoints/last.ckpt"]),
@@ -637,3 +640,21 @@ def test_metrics_files_are_strict_json():
     text = strict_json({"AP/vehicle": float("nan"), "l2": float("inf"), "n": 3, "t": torch.tensor(0.5), "x": [float("-inf")]})
     assert json.loads(text, parse_constant=lambda name: pytest.fail(f"bare {name}")) == {
         "AP/vehicle": None, "l2": None, "n": 3, "t": 0.5, "x": [None]}
+
+
+# ---------------------------------------------------------------------------------------------- paths that escape
+@pytest.mark.parametrize("filename", ["../outside.pcd.bin", "/etc/passwd", "sweeps/../../outside.pcd.bin"])
+def test_nuscenes_filenames_outside_the_root_are_refused(tmp_path, filename):
+    pytest.importorskip("nuscenes")
+    from lfplatform.sources.nuscenes import NuScenesSource, NuScenesSourceError
+    from test_nuscenes import SENSOR, VERSION, write_dataset
+
+    root = write_dataset(tmp_path / "nuscenes")
+    table = root / VERSION / "sample_data.json"
+    records = json.loads(table.read_text())
+    lidar = next(r for r in records if "LIDAR_TOP" in r["filename"])
+    lidar["filename"] = filename
+    table.write_text(json.dumps(records))
+    (tmp_path / "outside.pcd.bin").write_bytes(np.zeros(5 * 4, np.float32).tobytes())
+    with pytest.raises(NuScenesSourceError, match="points outside the dataset root"):
+        NuScenesSource(SENSOR, root, version=VERSION).load("scene-0061")

@@ -103,6 +103,25 @@ def normalise_overrides(overrides: list[str], fill: bool = True) -> tuple[list[s
     return result[:at] + filled + result[at:], filled
 
 
+_RUN_NAME = re.compile(r"^\+*run_name=(?P<value>.*)$")
+
+
+def check_run_name(overrides: list[str]) -> None:
+    """A run directory is ``output_root/run_name``: run_name must be one folder name, so that a run never
+    writes outside output_root (``run_name=../..`` would put its checkpoints two levels above it)."""
+    for item in overrides:
+        match = _RUN_NAME.match(item)
+        if not match:
+            continue
+        for name in match["value"].split(","):
+            name = name.strip().strip("'\"")
+            if name in ("", ".", "..") or "/" in name or "\\" in name:
+                raise UserError(
+                    f"run_name={match['value']}: a run name is one folder name under output_root (no '/', '..' or "
+                    "empty name); use output_root=DIR to put runs elsewhere"
+                )
+
+
 def _plugins_list() -> None:
     from rich.console import Console
     from rich.table import Table
@@ -227,6 +246,7 @@ def _main(args: list[str]) -> None:
 
     # `data generate` uses only the data group: its choices are checked, no network groups filled in.
     overrides, filled = normalise_overrides(args, fill=command != "data generate")
+    check_run_name(overrides)
     if filled and "--help" not in overrides and "--cfg" not in " ".join(overrides):
         os.environ["LFPLATFORM_FILLED_DEFAULTS"] = " ".join(filled)
     sys.argv = [sys.argv[0]] + overrides

@@ -320,12 +320,25 @@ class NuScenesSource:
             return None
         return np.array([r["is_key_frame"] for r in self._lidar_records(self._scene_record(scene_id))], dtype=bool)
 
+    def _blob_path(self, scene_name: str, filename: str) -> Path:
+        """``root/filename`` of a table's ``sample_data.filename``; refused unless it stays under the root (a
+        table naming ``../x`` or an absolute path would read a file outside the dataset)."""
+        relative = Path(str(filename))
+        root = self.root.resolve()
+        path = (root / relative).resolve()
+        if relative.is_absolute() or ".." in relative.parts or not path.is_relative_to(root):
+            raise NuScenesSourceError(
+                f"scene '{scene_name}': sample_data filename '{filename}' points outside the dataset root {self.root}; "
+                "the tables are damaged or not from nuScenes"
+            )
+        return self.root / relative
+
     def load(self, scene_id: str | os.PathLike, require_labels: bool | None = None) -> Scene:
         """Read one scene (by name or token); ``require_labels`` overrides the source's setting."""
         with_labels = self._labels_wanted(require_labels)
         scene = self._scene_record(scene_id)
         records = self._lidar_records(scene)
-        paths = [self.root / record["filename"] for record in records]
+        paths = [self._blob_path(scene["name"], record["filename"]) for record in records]
         missing = [path for path in paths if not path.is_file()]
         if missing:
             raise NuScenesSourceError(
