@@ -658,3 +658,13 @@ def test_nuscenes_filenames_outside_the_root_are_refused(tmp_path, filename):
     (tmp_path / "outside.pcd.bin").write_bytes(np.zeros(5 * 4, np.float32).tobytes())
     with pytest.raises(NuScenesSourceError, match="points outside the dataset root"):
         NuScenesSource(SENSOR, root, version=VERSION).load("scene-0061")
+
+
+def test_temporaries_left_by_a_killed_write_are_removed_when_the_split_is_generated(tmp_path):
+    source = _cached_source(tmp_path)
+    (path,) = source.scenes("val")
+    orphan = path.parent / f".{path.name}.0123456789ab.partial"
+    orphan.write_bytes(b"half a scene")
+    (path.parent / "manifest.json").unlink()  # the split is generated (resumed) again
+    assert _cached_source(tmp_path).scenes("val") == [path]
+    assert not orphan.exists() and path.is_file()

@@ -34,3 +34,15 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Replace ``path`` by ``text`` (UTF-8) atomically (see :func:`atomic_open`)."""
     with atomic_open(path) as stream:
         stream.write(text)
+
+
+def remove_partials(folder: str | os.PathLike) -> list[Path]:
+    """Delete the temporaries (``.<name>.<random>.partial``) that writes killed mid-way (kill -9, power loss)
+    left in ``folder``; returns them. Call it only while no other process writes there, i.e. under the lock
+    that the folder's writers hold."""
+    removed = []
+    for temporary in Path(folder).glob(".*.partial"):
+        if temporary.is_file():
+            temporary.unlink(missing_ok=True)
+            removed.append(temporary)
+    return removed

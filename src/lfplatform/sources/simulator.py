@@ -28,7 +28,7 @@ import os
 from pathlib import Path
 from typing import Any, Mapping
 
-from lfplatform.atomic_files import write_text_atomic
+from lfplatform.atomic_files import remove_partials, write_text_atomic
 from lfplatform.data.mcap_io import McapFormatError, read_scene, write_scene
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.sim import SimConfig, simulate_scenes
@@ -92,6 +92,7 @@ class _SimulatedDataset:
             os.close(folder)
 
     def _check_folder_locked(self, wanted: Any, config_path: Path) -> None:
+        remove_partials(self.root)  # config.json's temporary of a killed run (only config.json is written here)
         if config_path.is_file():
             try:
                 recorded = json.loads(config_path.read_text())
@@ -178,6 +179,9 @@ class _SimulatedDataset:
         return num_sweeps, sizes
 
     def _generate(self, split: str, split_dir: Path) -> dict[str, Any]:
+        # under the split's lock no one else writes here: temporaries are what a killed writer left
+        for temporary in remove_partials(split_dir):
+            log.info("removed %s, left by an interrupted write", temporary)
         count = self.counts[split]
         previous = self.manifest(split)
         damaged = set(self._damaged(split, previous)) if previous is not None else set()
