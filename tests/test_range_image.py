@@ -169,3 +169,29 @@ def test_se3_round_trips():
 def _rotation_x(angle: float) -> np.ndarray:
     c, s = math.cos(angle), math.sin(angle)
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def test_nearest_point_per_pixel_matches_the_numpy_lexsort_reference():
+    """Many points per pixel, exact range ties, dropped points: the same winner as a lexsort by (pixel, range)."""
+    from lfplatform.bench.reference import numpy_range_image
+
+    sensor = SensorSpec("ref8", tuple(np.linspace(10.0, -20.0, 8)), 64, max_range=50.0)
+    gen = np.random.default_rng(3)
+    n = 6000
+    rows, cols = gen.integers(0, 8, n), gen.integers(0, 64, n)
+    # well inside each pixel (no boundary ambiguity between float32 formulas); exact ties from duplicates below
+    azimuth = np.pi - (cols + 0.5 + gen.uniform(-0.3, 0.3, n)) * 2 * np.pi / 64
+    elevation = np.deg2rad(np.linspace(10.0, -20.0, 8)[rows] + gen.uniform(-0.5, 0.5, n))
+    distance = gen.uniform(0.5, 60.0, n)  # some below min_range, some beyond max_range
+    points = np.stack([distance * np.cos(elevation) * np.cos(azimuth), distance * np.cos(elevation) * np.sin(azimuth),
+                       distance * np.sin(elevation), gen.uniform(0, 1, n)], axis=1).astype(np.float32)
+    points[n // 2:: 3] = points[: n - n // 2: 3][: len(points[n // 2:: 3])]  # duplicates: exact range ties
+    points[::97, 0] = np.nan
+    image = build_range_image(points, sensor)
+    reference = numpy_range_image(points, sensor)
+    assert (reference >= 0).sum() > 400
+    np.testing.assert_array_equal(image.point_index.numpy(), reference)
+    # the winner is the nearest point of its pixel and, among equally near ones, the first
+    xyz = points[:, :3].astype(np.float64)
+    valid = image.valid.numpy()
+    np.testing.assert_allclose(image.range.numpy()[valid], np.linalg.norm(xyz, axis=1)[reference[valid]], rtol=1e-6)

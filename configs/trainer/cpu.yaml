@@ -12,3 +12,11 @@ precision: 32-true
 gradient_clip_val: 10.0
 log_every_n_steps: 10
 deterministic: false
+# Speed only (lfplatform.model.runtime; the same results either way): NHWC convolutions, torch's intra-op
+# threads (0: one per core), the loader workers' niceness, torch.compile of the network forward.
+runtime:
+  channels_last: true
+  intra_op_threads: 0
+  loader_nice: 0
+  compile: false
+  compile_mode: default

@@ -251,14 +251,21 @@ def _load(group: str, name: str) -> dict[str, Any]:
     return OmegaConf.to_container(node, resolve=False)
 
 
+def compose_config(overrides: Sequence[str] = ()) -> Any:
+    """The primary config (configs/lfplatform.yaml) as ``lfplatform fit`` composes it, with ``overrides``."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(_config_dir()), version_base=None):
+        return compose(config_name="lfplatform", overrides=list(overrides))
+
+
 def model_config(name: str) -> dict[str, Any]:
-    """configs/model/<name>.yaml with its ``defaults`` (paper extends small) merged in."""
-    config = _load("model", name)
-    parents = [d for d in config.pop("defaults", []) if d != "_self_"]
-    merged = OmegaConf.create({})
-    for parent in parents:
-        merged = OmegaConf.merge(merged, model_config(parent))
-    return OmegaConf.to_container(OmegaConf.merge(merged, config))
+    """configs/model/<name>.yaml as Hydra composes it (its defaults list merged in: paper extends small,
+    the model/loss group)."""
+    return OmegaConf.to_container(compose_config([f"model={name}"]).model, resolve=True)
 
 
 def build_rv_network(model: str, fusion: str, builder: SampleBuilder, seed: int) -> LaserFlowNet:

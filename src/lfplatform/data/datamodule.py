@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
@@ -250,11 +251,35 @@ class SampleCollator:
         return self.builder.collate(kept)
 
 
+class LoaderWorkerInit:
+    """DataLoader ``worker_init_fn`` that adds ``nice`` niceness to the worker, so that on a machine with few
+    cores the workers do not pre-empt the training process's intra-op threads. It also runs Lightning's worker
+    seeding where ``seed_everything(workers=True)`` asked for it (Lightning adds its own only to loaders
+    without a ``worker_init_fn``)."""
+
+    def __init__(self, nice: int) -> None:
+        self.nice = int(nice)
+
+    def __call__(self, worker_id: int) -> None:
+        if os.environ.get("PL_SEED_WORKERS") == "1":
+            from lightning.fabric.utilities.seed import pl_worker_init_function
+
+            pl_worker_init_function(worker_id)
+        try:
+            os.nice(self.nice)
+        except OSError:  # not permitted here: run at the parent's priority
+            pass
+
+
 class LaserFlowDataModule(L.LightningDataModule):
     """Data for fit / validate / test / predict (see :meth:`from_config` for the config keys).
 
     ``predict_split`` (default ``test``) names the split that ``predict`` runs over, or an MCAP file.
+    ``loader_worker_nice`` is the niceness the loader workers add to themselves (``trainer.runtime.loader_nice``,
+    set by the training commands).
     """
+
+    loader_worker_nice: int = 0
 
     def __init__(
         self,
@@ -416,6 +441,7 @@ class LaserFlowDataModule(L.LightningDataModule):
             collate_fn=SampleCollator(dataset.builder),
             pin_memory=torch.cuda.is_available(),
             persistent_workers=self.num_workers > 0,
+            worker_init_fn=LoaderWorkerInit(self.loader_worker_nice) if self.num_workers and self.loader_worker_nice else None,
         )
 
     def train_dataloader(self) -> DataLoader:

@@ -123,26 +123,24 @@ def build_range_image(
         rows = elevation_to_row(elevation, sensor.elevations())
     cols = azimuth_to_column(azimuth, width)
 
-    kept = torch.nonzero(keep, as_tuple=True)[0]
-    pixel = rows[kept] * width + cols[kept]
-    # Nearest first, then a stable sort by pixel: the first entry of every pixel run is its nearest point.
-    by_range = torch.argsort(distance[kept], stable=True)
-    by_pixel = torch.argsort(pixel[by_range], stable=True)
-    order = by_range[by_pixel]
-    sorted_pixel = pixel[order]
-    first = torch.ones_like(sorted_pixel, dtype=torch.bool)
-    first[1:] = sorted_pixel[1:] != sorted_pixel[:-1]
-    winner_pixel = sorted_pixel[first]
-    winner_point = kept[order[first]]
-
-    point_index = torch.full((height * width,), -1, dtype=torch.int64)
-    point_index[winner_pixel] = winner_point
-    point_index = point_index.view(height, width)
-    valid = point_index >= 0
+    # Nearest point per pixel without sorting: the per-pixel minimum range (scatter amin), then among the
+    # points at that range the lowest index (a second scatter amin), i.e. the first point of the pixel's run
+    # in a stable sort by (pixel, range). Dropped points go to one extra slot past the last pixel.
+    num_pixels = height * width
+    slot = torch.where(keep, rows * width + cols, num_pixels)
+    distance_kept = torch.where(keep, distance, torch.inf)
+    nearest = torch.full((num_pixels + 1,), torch.inf).scatter_reduce_(0, slot, distance_kept, "amin")
+    candidate = torch.where(keep & (distance_kept == nearest[slot]), torch.arange(num_points), num_points)
+    winner = torch.full((num_pixels + 1,), num_points).scatter_reduce_(0, slot, candidate, "amin")[:num_pixels]
+    winner = winner.view(height, width)
+    valid = winner < num_points
+    point_index = torch.where(valid, winner, -1)
     # Empty pixels read a padding row of zeros appended after the N points (also safe for N = 0).
-    padded_index = torch.where(valid, point_index, num_points)
-    padded = torch.cat([torch.stack([distance, xyzi[:, 3]], dim=1), xyz], dim=1)
-    padded = torch.cat([padded, torch.zeros(1, 5, dtype=torch.float32)], dim=0)[padded_index]
+    per_point = torch.zeros(num_points + 1, 5)
+    per_point[:num_points, 0] = distance
+    per_point[:num_points, 1] = xyzi[:, 3]
+    per_point[:num_points, 2:] = xyz
+    padded = per_point[winner]
     return RangeImage(
         range=padded[..., 0],
         intensity=padded[..., 1],
