@@ -629,6 +629,12 @@ def test_a_trained_run_loads_safely_and_refuses_damaged_or_mismatched_checkpoint
     assert "name the file *.mcap" in line
     assert torch.load(last, weights_only=True)["global_step"] == 4  # untouched by the failed commands
 
+    # no data on the command line: the checkpoint's (tiny) dataset is evaluated, and the log says so
+    no_data = [item for item in TINY_RUN if not item.startswith("data.")]
+    validated = cli(["validate", *no_data, f"ckpt_path={last}", "run_name=validated"])
+    assert validated.code == 0, validated.err[-3000:]
+    assert "evaluating on the checkpoint's data: simulator (seed 0, 2/1/1 scenes)" in validated.out + validated.err
+
     resumed = cli(["fit", *TINY_RUN, "trainer.max_steps=5", f"ckpt_path={last}", "run_name=resumed"])
     assert resumed.code == 0, resumed.err[-3000:]
     assert torch.load(tmp_path / "outputs" / "resumed" / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 5
@@ -668,3 +674,29 @@ def test_temporaries_left_by_a_killed_write_are_removed_when_the_split_is_genera
     (path.parent / "manifest.json").unlink()  # the split is generated (resumed) again
     assert _cached_source(tmp_path).scenes("val") == [path]
     assert not orphan.exists() and path.is_file()
+
+
+def test_evaluation_uses_the_checkpoints_data_unless_the_command_line_chooses_data(tmp_path):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf
+
+    from lfplatform.cli import _config_dir
+    from lfplatform.training.commands import data_chosen, model_config_for
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=_config_dir(), version_base="1.3"):
+        cfg = compose(config_name="lfplatform", overrides=["+fusion=proposed", "+curriculum=uncertainty", "+head=vehicle"])
+    GlobalHydra.instance().clear()
+    trained = OmegaConf.to_container(cfg, resolve=True)
+    trained["data"]["source"].update(seed=99, cache_dir="/the/training/machine")
+    trained["data"].update(sensor="small256", num_workers=7)
+    checkpoint = {"state_dict": {}, "hyper_parameters": {"config": trained}}
+
+    evaluated = model_config_for(cfg, checkpoint, "test", overrides=["trainer.max_steps=1"])
+    assert evaluated.data.source.seed == 99 and evaluated.data.sensor == "small256"
+    assert evaluated.data.source.cache_dir == cfg.data.source.cache_dir and evaluated.data.num_workers == cfg.data.num_workers
+    chosen = model_config_for(cfg, checkpoint, "test", overrides=["data.batch_size=3"])
+    assert chosen.data.source.seed == cfg.data.source.seed and chosen.data.sensor == "small256"
+    assert data_chosen(["data=nuscenes"]) and data_chosen(["+data.x=1"]) and data_chosen(["experiment=paper_atg4d"])
+    assert not data_chosen(["database=1", "model.data=2"])

@@ -106,10 +106,36 @@ def _checkpoint_config(checkpoint: dict[str, Any]) -> dict[str, Any]:
     return checkpoint.get("hyper_parameters", {}).get("config", {})
 
 
-def model_config_for(cfg: DictConfig, checkpoint: dict[str, Any] | None, command: str) -> DictConfig:
+def data_chosen(overrides: list[str]) -> bool:
+    """Whether command-line overrides choose the data (``data=...``, ``data.x=...``, ``experiment=...``)."""
+    keys = (item.lstrip("+~").split("=", 1)[0] for item in overrides)
+    return any(key.split(".", 1)[0].split("/", 1)[0] in ("data", "experiment") for key in keys)
+
+
+def describe_data(data_cfg: dict[str, Any]) -> str:
+    """``simulator (seed 2026, 24/4/8 scenes), sensor small256`` or ``mcap at /logs, sensor hdl32e``."""
+    source = data_cfg.get("source") or {}
+    sensor = data_cfg.get("sensor")
+    sensor = sensor if isinstance(sensor, str) else (sensor or {}).get("name", "custom")
+    if source.get("name") == "simulator":
+        counts = source.get("num_scenes") or {}
+        what = f"simulator (seed {source.get('seed')}, {'/'.join(str(counts.get(s)) for s in ('train', 'val', 'test'))} scenes)"
+    else:
+        what = f"{source.get('name')} at {source.get('root')}"
+    return f"{what}, sensor {sensor}"
+
+
+# Data settings that belong to the machine, not to the dataset: kept from the command line's config.
+_MACHINE_DATA_KEYS = ("num_workers",)
+
+
+def model_config_for(cfg: DictConfig, checkpoint: dict[str, Any] | None, command: str,
+                     overrides: list[str] | None = None) -> DictConfig:
     """For evaluation commands the architecture comes from the checkpoint: the network groups the user did
-    not choose explicitly (fusion, curriculum, head: filled-in defaults) and the model, and the sensor and
-    sweep layout of the data it was trained on."""
+    not choose explicitly (fusion, curriculum, head: filled-in defaults) and the model. So does the data: the
+    checkpoint's whole data config when the command line chooses none (``overrides`` holds no ``data``/
+    ``experiment`` override; the cache folder and loader workers stay this machine's), else the command line's
+    data with the checkpoint's sensor and sweep layout. Which data is evaluated is logged either way."""
     if checkpoint is None or command == "fit":
         return cfg
     stored = _checkpoint_config(checkpoint)
@@ -121,9 +147,24 @@ def model_config_for(cfg: DictConfig, checkpoint: dict[str, Any] | None, command
         if f"+{group}={cfg[group].get('name', '')}" in filled or group not in merged:
             merged[group] = stored.get(group, merged.get(group))
     merged["model"] = stored.get("model", merged["model"])
-    for key in ("sensor", "num_sweeps", "future_steps", "future_interval", "map_channels"):
-        if key in stored.get("data", {}):
-            merged["data"][key] = stored["data"][key]
+    stored_data = stored.get("data") if isinstance(stored.get("data"), dict) else {}
+    if stored_data and not data_chosen(overrides or []):
+        data = json.loads(json.dumps(stored_data))
+        current = merged["data"]
+        for key in _MACHINE_DATA_KEYS:
+            if key in current:
+                data[key] = current[key]
+        if isinstance(data.get("source"), dict) and "cache_dir" in data["source"]:
+            data["source"]["cache_dir"] = (current.get("source") or {}).get("cache_dir", data["source"]["cache_dir"])
+        merged["data"] = data
+        log.info("%s: evaluating on the checkpoint's data: %s (choose other data with data=...)", command,
+                 describe_data(data))
+    else:
+        for key in ("sensor", "num_sweeps", "future_steps", "future_interval", "map_channels"):
+            if key in stored_data:
+                merged["data"][key] = stored_data[key]
+        log.info("%s: evaluating on the data of the command line: %s (the checkpoint was trained on %s)", command,
+                 describe_data(merged["data"]), describe_data(stored_data) if stored_data else "unrecorded data")
     return OmegaConf.create(merged)
 
 
@@ -347,12 +388,16 @@ def check_added_keys(overrides: list[str]) -> None:
 _ABSENT = object()
 
 
+def _task_overrides() -> list[str]:
+    """The command line's overrides of this Hydra job (empty outside a Hydra app)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
+
+
 def run(command: str, cfg: DictConfig) -> None:
     if command != "data generate":
-        from hydra.core.hydra_config import HydraConfig
-
-        if HydraConfig.initialized():
-            check_added_keys(list(HydraConfig.get().overrides.task))
+        check_added_keys(_task_overrides())
     if command == "data generate":
         return generate_data(cfg)
     if "fusion" not in cfg or "curriculum" not in cfg or "head" not in cfg:
@@ -376,7 +421,7 @@ def run(command: str, cfg: DictConfig) -> None:
             f"ckpt_path={checkpoint} holds weights but no training state to resume; resume from a last.ckpt or "
             "best-*.ckpt that `lfplatform fit` wrote"
         )
-    cfg = model_config_for(cfg, loaded, command)
+    cfg = model_config_for(cfg, loaded, command, _task_overrides())
     datamodule = build_datamodule(cfg)
     module = build_module(cfg, datamodule)
     trainer = build_trainer(cfg, run_dir, command)
