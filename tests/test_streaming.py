@@ -119,6 +119,27 @@ def test_predict_sequence_gives_one_frame_per_sample(scene, builder):
     assert len(predict_sequence(net, short, builder, include_warmup=True)) == len(short.sweeps)
 
 
+def test_predict_sequence_with_folded_batchnorm_gives_the_unfolded_detections(scene, builder):
+    net = _network("proposed", builder)
+    gen = torch.Generator().manual_seed(5)
+    with torch.no_grad():  # running statistics that are not the identity, so folding changes the weights
+        for module in net.modules():
+            if isinstance(module, torch.nn.BatchNorm2d):
+                module.running_mean.copy_(0.1 * torch.randn(module.num_features, generator=gen))
+                module.running_var.copy_(0.5 + torch.rand(module.num_features, generator=gen))
+    short = dataclasses.replace(scene, sweeps=scene.sweeps[:NUM_SWEEPS + 2], labels=None)
+    options = {"score_threshold": 0.0, "max_objects": 5}
+    folded = predict_sequence(net, short, builder, options)
+    plain = predict_sequence(net, short, builder, options, fold_batchnorm=False)
+    assert len(folded) == len(plain) > 0
+    for a, b in zip(folded, plain):
+        torch.testing.assert_close(a["scores"], b["scores"], rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(a["boxes"], b["boxes"], rtol=1e-4, atol=1e-4)
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())  # the caller's network is unchanged
+    with pytest.raises(StreamingError, match="train mode"):
+        predict_sequence(net.train(), short, builder, options)
+
+
 def test_bad_inputs_are_refused_with_the_fix(scene, builder):
     net = _network("proposed", builder)
     with pytest.raises(StreamingError, match="num_sweeps=3"):

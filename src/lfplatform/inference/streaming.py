@@ -46,6 +46,7 @@ from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import Scene
 from lfplatform.decode.postprocess import detect_objects
 from lfplatform.geometry.se3 import relative_pose
+from lfplatform.model.fold import fold_batchnorm as fold_batchnorm_into_convolutions
 from lfplatform.model.fusion.proposed import SweepFeatureFusion, ego_motion_features
 from lfplatform.model.network import LaserFlowNet
 from lfplatform.model.outputs import HeadOutput
@@ -332,6 +333,7 @@ def predict_sequence(
     postprocess: Mapping[str, Any] | None = None,
     *,
     include_warmup: bool = False,
+    fold_batchnorm: bool = True,
 ) -> list[dict[str, Any]]:
     """Detections and forecasts of every frame of a scene, run sweep by sweep with :class:`StreamingPredictor`.
 
@@ -343,11 +345,20 @@ def predict_sequence(
             (score_threshold, bandwidth, nms_iou, max_objects).
         include_warmup: also return the first S frames, whose missing history is padded (see the module
             docstring); by default frames start at ``builder.sample_indices(scene)[0]`` as ``lfplatform predict``.
+        fold_batchnorm: run a copy of ``network`` with its BatchNorms folded into the convolutions
+            (:func:`lfplatform.model.fold.fold_batchnorm`: the same outputs to 1e-5, one pass less per layer).
 
     Returns:
         One dict per frame as :func:`detect_objects` gives (boxes, scores, labels, trajectory, yaw, scale, dims),
         tensors on the CPU, plus ``frame_id`` = ``"<scene name>:<sweep index>"``.
     """
+    if network.training:
+        raise StreamingError(
+            "the network is in train mode: BatchNorm would use batch statistics and cached features would "
+            "not match a recompute; call network.eval() first"
+        )
+    if fold_batchnorm:
+        network = fold_batchnorm_into_convolutions(network)
     predictor = StreamingPredictor(network, builder.sensor, builder.num_sweeps, builder.channel_names)
     options = dict(postprocess or {})
     frames = []
