@@ -700,3 +700,91 @@ def test_evaluation_uses_the_checkpoints_data_unless_the_command_line_chooses_da
     assert chosen.data.source.seed == cfg.data.source.seed and chosen.data.sensor == "small256"
     assert data_chosen(["data=nuscenes"]) and data_chosen(["+data.x=1"]) and data_chosen(["experiment=paper_atg4d"])
     assert not data_chosen(["database=1", "model.data=2"])
+
+
+# ---------------------------------------------------------------------------------------------- logs through the CLI
+def _good_log(root: Path, split: str, name: str, scene_name: str | None = None) -> Path:
+    from lfplatform.data.sensor import SensorSpec
+    from test_samples import make_scene
+
+    scene = make_scene(scene_name or f"{split}-{name}")
+    scene.sensor = SensorSpec.preset("small")
+    return _write(root, split, name, scene)
+
+
+def _corrupt(kind: str, good: bytes) -> bytes:
+    return {
+        "empty": b"",
+        "text": b"these are not the logs you are looking for\n",
+        "random bytes": np.random.default_rng(0).bytes(4096),
+        "first half": good[: len(good) // 2],
+        "last byte missing": good[:-1],
+        "magic only": good[:8],
+        "garbage after the header": good[:8] + b"\0" * (len(good) - 8),
+        "footer zeroed": good[:-40] + b"\0" * 40,
+    }[kind]
+
+
+MCAP_CLI = ["data=mcap", "data.sensor=small", "data.num_sweeps=3", "data.future_steps=2", "data.num_workers=0",
+            "data.batch_size=2", "model.backbone.channels=8", "model.backbone.num_stages=2", "trainer.max_steps=1",
+            "logger=csv"]
+
+
+@pytest.mark.parametrize("kind", ["empty", "text", "random bytes", "first half", "last byte missing", "magic only",
+                                  "garbage after the header", "footer zeroed"])
+def test_a_corrupt_validation_log_is_one_line_naming_it(cli, tmp_path, kind):
+    root = tmp_path / "logs"
+    good = _good_log(root, "train", "0.mcap")
+    _good_log(root, "train", "1.mcap")
+    bad = root / "val" / "bad.mcap"
+    bad.parent.mkdir()
+    bad.write_bytes(_corrupt(kind, good.read_bytes()))
+    before = _tree(root)
+    line = cli(["fit", *MCAP_CLI, f"data.source.root={root}"]).one_line_error()
+    assert str(bad) in line, line
+    assert _tree(root) == before  # logs are read, never written
+
+
+def test_log_problems_through_the_cli(cli, tmp_path):
+    from lfplatform.data.sensor import SensorSpec
+    from test_samples import make_scene
+
+    root = tmp_path / "logs"
+    _good_log(root, "train", "0.mcap")
+    _good_log(root, "val", "a.mcap", scene_name="drive")
+    _good_log(root, "val", "b.mcap", scene_name="drive")
+    line = cli(["fit", *MCAP_CLI, f"data.source.root={root}"]).one_line_error()
+    assert "both hold scene 'drive'" in line
+    (root / "val" / "b.mcap").unlink()
+    wide = make_scene("wide")
+    wide.sensor = SensorSpec.preset("hdl32e")
+    _write(root, "val", "wide.mcap", wide)
+    line = cli(["fit", *MCAP_CLI, f"data.source.root={root}"]).one_line_error()
+    assert "wide.mcap was recorded with sensor 'hdl32e'" in line and "set data.sensor=hdl32e" in line
+    line = cli(["fit", *MCAP_CLI, f"data.source.root={root}", "data.source.splits.val=nothing/*.mcap"]).one_line_error()
+    assert "no files match 'nothing/*.mcap'" in line
+    line = cli(["fit", *MCAP_CLI, f"data.source.root={root}", "data.source.topics={lidar: /nope}"]).one_line_error()
+    assert "/nope" in line
+
+
+def test_a_kill_while_last_ckpt_is_written_leaves_the_previous_one(tmp_path, monkeypatch):
+    import lightning as L
+
+    from lfplatform.training.checkpointing import LAST, save_last_checkpoint
+
+    trainer = L.Trainer(default_root_dir=str(tmp_path), max_steps=2, logger=False, enable_progress_bar=False,
+                        enable_model_summary=False, enable_checkpointing=False, limit_val_batches=0)
+    trainer.fit(_WorseningModel.make())
+    folder = tmp_path / "checkpoints"
+    save_last_checkpoint(trainer, folder)
+    before = (folder / LAST).read_bytes()
+
+    def killed_mid_write(path, *args, **kwargs):
+        Path(path).write_bytes(before[: len(before) // 3])
+        raise KeyboardInterrupt  # stands for kill -9 during the write
+
+    monkeypatch.setattr(trainer, "save_checkpoint", killed_mid_write)
+    with pytest.raises(KeyboardInterrupt):
+        save_last_checkpoint(trainer, folder)
+    assert (folder / LAST).read_bytes() == before
+    assert torch.load(folder / LAST, weights_only=True)["global_step"] == 2
