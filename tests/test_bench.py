@@ -10,7 +10,7 @@ import torch
 
 from lfplatform.bench.bev import BEVConfigError, BEVGrid, BEVNet, BEVUNet, voxelize_sweeps
 from lfplatform.bench.run import (
-    SECTIONS,
+    DEFAULT_SECTIONS,
     StagedPipeline,
     build_parser,
     build_rv_network,
@@ -25,7 +25,7 @@ TINY = [
     "--quick", "--sensors", "8x128", "--num-sweeps", "3", "--runs", "2", "--warmup", "1",
     "--ranges", "10,20", "--bev-resolution", "2.0", "--scaling-runs", "1",
     "--train-steps", "1", "--loader-batches", "2", "--data-scenes", "1", "--data-sweeps", "6",
-    "--data-sensor", "8x128", "--loader-workers", "0",
+    "--data-sensor", "8x128", "--loader-workers", "0", "--train-warmup", "1", "--train-rounds", "1",
 ]  # fmt: skip
 
 
@@ -42,7 +42,7 @@ def _positive(value) -> bool:
 
 def test_tiny_bench_writes_every_section_with_positive_ratios(tiny_report, capsys):
     out, report = tiny_report
-    assert set(SECTIONS) <= set(report)
+    assert set(DEFAULT_SECTIONS) <= set(report)
     assert (out / "bench.md").read_text().startswith("# lfplatform bench")
     latency = report["latency"]["8x128"]
     assert latency["shape"] == [8, 128] and latency["runs"] == 2
@@ -59,9 +59,19 @@ def test_tiny_bench_writes_every_section_with_positive_ratios(tiny_report, capsy
     streaming = report["streaming"]["8x128"]
     assert streaming["mode"] == "cached"
     assert _positive(streaming["speedup"]) and _positive(streaming["speedup_with_range_images"])
+    range_image = latency["range_image"]
+    assert range_image["same_pixels_as_reference"] and _positive(range_image["ratio"])
+    assert latency["folded_max_abs_difference"] < 1e-4 and _positive(latency["forward_folded_ms"])
     training = report["training"]
     assert _positive(training["loader_to_train_ratio"]) and _positive(training["train_samples_per_s"])
     assert training["meets_target"] == (training["loader_to_train_ratio"] >= 2.0)
+    # each variant ran in its own process, with the runtime settings its overrides ask for
+    variants = training["variants"]
+    assert set(variants) == {"current", "levers_off"} and not training["variant_errors"]
+    assert variants["current"]["runtime"]["channels_last"] and not variants["levers_off"]["runtime"]["channels_last"]
+    assert variants["current"]["current_over_this"] == 1.0 and _positive(variants["levers_off"]["current_over_this"])
+    assert 0 < training["train_step_matmul_share"] and training["train_step_gflop"] > 0
+    assert "fit" not in report  # two real fits only when asked for
     assert _positive(report["compute"]["gflops_per_s"])
     assert "skipped" in report["cuda"] or "device_name" in report["cuda"]
     scaling = report["scaling"]

@@ -51,6 +51,8 @@ from omegaconf import OmegaConf
 from torch.utils.flop_counter import FlopCounterMode
 
 from lfplatform.bench.bev import BEVGrid, BEVNet, voxelize_sweeps
+from lfplatform.bench.reference import numpy_range_image
+from lfplatform.data.range_image import build_range_image
 from lfplatform.data.samples import SampleBuilder
 from lfplatform.data.sensor import SENSOR_PRESETS, SensorSpec
 from lfplatform.data.sim import SimConfig, simulate_scene
@@ -63,20 +65,24 @@ from lfplatform.inference.streaming import (
     transform_previous_features,
     warp_and_concatenate,
 )
+from lfplatform.model.fold import fold_batchnorm
 from lfplatform.model.fusion.proposed import SweepFeatureFusion
 from lfplatform.model.network import LaserFlowNet, build_network
 
-SECTIONS = ("latency", "streaming", "training", "compute", "cuda", "scaling")
+SECTIONS = ("latency", "streaming", "training", "compute", "cuda", "scaling", "fit")
+DEFAULT_SECTIONS = SECTIONS[:-1]  # fit (two real `lfplatform fit` runs) only when asked for
 FUSIONS = ("proposed", "late", "early")
 FUTURE_STEPS = 6  # the shipped data configs' future_steps
 # --quick replaces the defaults of the options it names (explicit options still win)
 FULL_DEFAULTS = {
     "model": "paper", "runs": 20, "warmup": 3, "bev_resolution": 0.2, "scaling_runs": 5,
-    "train_steps": 20, "loader_batches": 40, "data_scenes": 4, "data_sweeps": 40,
+    "train_steps": 20, "train_warmup": 5, "train_rounds": 3, "loader_batches": 40, "data_scenes": 4,
+    "data_sweeps": 40,
 }  # fmt: skip
 QUICK_DEFAULTS = {
     "model": "small", "runs": 5, "warmup": 1, "bev_resolution": 0.8, "scaling_runs": 3,
-    "train_steps": 3, "loader_batches": 10, "data_scenes": 3, "data_sweeps": 24,
+    "train_steps": 8, "train_warmup": 2, "train_rounds": 2, "loader_batches": 10, "data_scenes": 3,
+    "data_sweeps": 24,
 }  # fmt: skip
 
 
@@ -110,8 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
              "backbone) or small (configs/model/small.yaml) (default: paper, --quick: small); the training "
              "section always uses the default config (small)")
     add("--fusion", choices=FUSIONS, default="proposed", help="fusion of the measured network (default: proposed)")
-    add("--sections", default=",".join(SECTIONS),
-        help=f"comma-separated sections to run, from {', '.join(SECTIONS)} (default: all)")
+    add("--sections", default=",".join(DEFAULT_SECTIONS),
+        help=f"comma-separated sections to run, from {', '.join(SECTIONS)} (default: all but fit, which "
+             "times two real `lfplatform fit` runs)")
     add("--ranges", default="60,120,240",
         help="comma-separated ranges in metres for the scaling section; the BEV grid side is 2 x range and "
              "ratios are to the first range (default: 60,120,240)")
@@ -123,8 +130,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="sensor of the scaling section (default: the largest of --sensors)")
     add("--scaling-runs", type=int, default=None, help="timed runs per range in the scaling section "
         f"(default: {FULL_DEFAULTS['scaling_runs']}, --quick: {QUICK_DEFAULTS['scaling_runs']})")
-    add("--train-steps", type=int, default=None, help="timed training steps after one warm-up step "
-        f"(default: {FULL_DEFAULTS['train_steps']}, --quick: {QUICK_DEFAULTS['train_steps']})")
+    add("--train-steps", type=int, default=None, help="timed optimiser steps of each training run, after "
+        f"--train-warmup untimed ones (default: {FULL_DEFAULTS['train_steps']}, --quick: {QUICK_DEFAULTS['train_steps']})")
+    add("--train-warmup", type=int, default=None, help="untimed first optimiser steps of each training run "
+        f"(default: {FULL_DEFAULTS['train_warmup']}, --quick: {QUICK_DEFAULTS['train_warmup']})")
+    add("--train-rounds", type=int, default=None, help="training rounds; each round runs every variant once, in "
+        f"turn, and the median is reported (default: {FULL_DEFAULTS['train_rounds']}, --quick: "
+        f"{QUICK_DEFAULTS['train_rounds']})")
+    add("--train-variants", default="current,levers_off,baseline",
+        help="training variants, from %s: current (this checkout as configured), levers_off (this checkout with "
+             "the speed levers switched off: %s), baseline (the checkout given by --baseline), compile "
+             "(trainer.runtime.compile=true) (default: current,levers_off,baseline)" % (", ".join(TRAIN_VARIANTS),
+                                                                                         " ".join(LEVERS_OFF)))
+    add("--baseline", default=None,
+        help="another checkout of lfplatform (e.g. `git worktree add /tmp/lf-old <commit>`) whose training "
+             "throughput is measured in turn with this one's, each run in its own process")
+    add("--fit-steps", default="10,50",
+        help="fit section: the two max_steps of the timed `lfplatform fit` runs (default: 10,50)")
     add("--loader-batches", type=int, default=None, help="timed train-loader batches after the first one "
         f"(default: {FULL_DEFAULTS['loader_batches']}, --quick: {QUICK_DEFAULTS['loader_batches']})")
     add("--loader-workers", type=int, default=None,
@@ -163,6 +185,11 @@ class BenchSettings:
     scaling_sensor: SensorSpec
     scaling_runs: int
     train_steps: int
+    train_warmup: int
+    train_rounds: int
+    train_variants: tuple[str, ...]
+    baseline: Path | None
+    fit_steps: tuple[int, int]
     loader_batches: int
     loader_workers: int | None
     data_sensor: SensorSpec | None
@@ -201,7 +228,8 @@ def resolve_settings(args: argparse.Namespace) -> BenchSettings:
     defaults = QUICK_DEFAULTS if args.quick else FULL_DEFAULTS
     value = {name: getattr(args, name) if getattr(args, name) is not None else default
              for name, default in defaults.items()}  # fmt: skip
-    for name in ("runs", "scaling_runs", "train_steps", "loader_batches", "data_scenes", "num_sweeps"):
+    for name in ("runs", "scaling_runs", "train_steps", "train_warmup", "train_rounds", "loader_batches",
+                 "data_scenes", "num_sweeps"):
         number = value[name] if name in value else getattr(args, name)
         if number < 1:
             raise BenchConfigError(f"--{name.replace('_', '-')} must be >= 1, got {number}")
@@ -215,6 +243,18 @@ def resolve_settings(args: argparse.Namespace) -> BenchSettings:
     unknown = sorted(set(sections) - set(SECTIONS))
     if unknown or not sections:
         raise BenchConfigError(f"unknown sections {unknown}; choose from {', '.join(SECTIONS)}")
+    variants = tuple(v.strip() for v in args.train_variants.split(",") if v.strip())
+    if not variants or set(variants) - set(TRAIN_VARIANTS):
+        raise BenchConfigError(f"--train-variants must name some of {', '.join(TRAIN_VARIANTS)}, got '{args.train_variants}'")
+    baseline = Path(args.baseline).expanduser().resolve() if args.baseline else None
+    if baseline is not None and not ((baseline / "src" / "lfplatform").is_dir() and (baseline / "configs").is_dir()):
+        raise BenchConfigError(f"--baseline {args.baseline}: not a checkout of lfplatform (needs src/lfplatform and configs/)")
+    try:
+        fit_steps = tuple(int(v) for v in args.fit_steps.split(","))
+    except ValueError:
+        fit_steps = ()
+    if len(fit_steps) != 2 or not 1 <= fit_steps[0] < fit_steps[1]:
+        raise BenchConfigError(f"--fit-steps must be two step counts LOW,HIGH with 1 <= LOW < HIGH, got '{args.fit_steps}'")
     sensors = [parse_sensor(name) for name in args.sensors.split(",") if name.strip()]
     if not sensors:
         raise BenchConfigError("--sensors needs at least one sensor")
@@ -231,7 +271,9 @@ def resolve_settings(args: argparse.Namespace) -> BenchSettings:
         quick=args.quick, model=value["model"], fusion=args.fusion, sections=sections,
         ranges=_positive_list(args.ranges, "--ranges"), bev_resolution=value["bev_resolution"],
         bev_height_slices=args.bev_height_slices, scaling_sensor=scaling_sensor, scaling_runs=value["scaling_runs"],
-        train_steps=value["train_steps"], loader_batches=value["loader_batches"], loader_workers=args.loader_workers,
+        train_steps=value["train_steps"], train_warmup=value["train_warmup"], train_rounds=value["train_rounds"],
+        train_variants=variants, baseline=baseline, fit_steps=fit_steps,
+        loader_batches=value["loader_batches"], loader_workers=args.loader_workers,
         data_sensor=parse_sensor(args.data_sensor) if args.data_sensor else None,
         data_scenes=value["data_scenes"], data_sweeps=value["data_sweeps"],
         data_cache=Path(args.data_cache).expanduser() if args.data_cache else out / "data_cache",
@@ -467,6 +509,40 @@ def peak_memory_mib(pipeline: StagedPipeline, settings: BenchSettings) -> tuple[
     return mib, CPU_MEMORY_METHOD
 
 
+@torch.no_grad()
+def _folded_forward(pipeline: StagedPipeline, batch: Any, settings: BenchSettings) -> dict[str, Any]:
+    """Network forward with and without BatchNorm folded into the convolutions, timed in turn."""
+    network = pipeline.network
+    folded = fold_batchnorm(network)
+    plain_out, folded_out = network(batch), folded(batch)
+    difference = max(float((getattr(plain_out, f) - getattr(folded_out, f)).abs().max())
+                     for f in ("logits", "log_dims", "displacement", "rotation", "log_scale"))  # fmt: skip
+    plain_s, folded_s = [], []
+    for _ in range(settings.warmup):
+        network(batch), folded(batch)
+    for _ in range(settings.runs):
+        plain_s += time_calls(lambda: network(batch), 1, 0, settings.device)
+        folded_s += time_calls(lambda: folded(batch), 1, 0, settings.device)
+    return {"forward_ms": _ms(plain_s), "forward_folded_ms": _ms(folded_s),
+            "folded_max_abs_difference": difference}  # fmt: skip
+
+
+def _range_image_vs_numpy(pipeline: StagedPipeline, settings: BenchSettings) -> dict[str, Any]:
+    """build_range_image of the current sweep against the numpy lexsort reference, timed in turn."""
+    sweep = pipeline.scene.sweeps[pipeline.index]
+    sensor = pipeline.builder.sensor
+    ours = build_range_image(sweep.points, sensor)
+    same = bool(np.array_equal(ours.point_index.numpy(), numpy_range_image(sweep.points, sensor)))
+    ours_s, numpy_s = [], []
+    for _ in range(settings.warmup):
+        build_range_image(sweep.points, sensor), numpy_range_image(sweep.points, sensor)
+    for _ in range(max(settings.runs, 5)):
+        ours_s += time_calls(lambda: build_range_image(sweep.points, sensor), 1, 0, torch.device("cpu"))
+        numpy_s += time_calls(lambda: numpy_range_image(sweep.points, sensor), 1, 0, torch.device("cpu"))
+    return {"points": int(len(sweep.points)), "build_ms": _ms(ours_s), "numpy_lexsort_ms": _ms(numpy_s),
+            "ratio": _ms(ours_s) / _ms(numpy_s), "same_pixels_as_reference": same}  # fmt: skip
+
+
 def latency_section(settings: BenchSettings, log: Callable[[str], None]) -> dict[str, Any]:
     results = {}
     for sensor in settings.sensors:
@@ -484,6 +560,8 @@ def latency_section(settings: BenchSettings, log: Callable[[str], None]) -> dict
         network_ms = _ms([sum(run[n] for n in network_stages) for run in per_run])
         network_flops = sum(flops[n] for n in network_stages)
         memory, method = peak_memory_mib(pipeline, settings)
+        folded = _folded_forward(pipeline, state["batch"], settings)
+        range_image = _range_image_vs_numpy(pipeline, settings)
         results[sensor.name] = {
             "shape": [sensor.height, sensor.width],
             "num_sweeps": settings.num_sweeps,
@@ -499,6 +577,9 @@ def latency_section(settings: BenchSettings, log: Callable[[str], None]) -> dict
             "network_gflops_per_s": network_flops / 1e9 / (network_ms / 1000.0),
             "peak_memory_mib": memory,
             "peak_memory_method": method,
+            "range_images_per_sweep_ms": stages_ms["range_images"] / settings.num_sweeps,
+            "range_image": range_image,
+            **folded,
             "detections": int(state["detections"][0]["boxes"].shape[0]),
         }
     return results
@@ -564,14 +645,14 @@ def default_data_config(settings: BenchSettings) -> dict[str, Any]:
     return OmegaConf.to_container(OmegaConf.create(config), resolve=True)
 
 
-def _loader_throughput(data_config: dict[str, Any], settings: BenchSettings) -> tuple[float, list[Any], Any]:
-    """(samples/s of the train loader after its first batch, the first train_steps + 1 batches, the data module)."""
+def _loader_throughput(data_config: dict[str, Any], settings: BenchSettings) -> tuple[float, Any, Any]:
+    """(samples/s of the train loader after its first batch, its first batch, the data module)."""
     from lfplatform.data.datamodule import LaserFlowDataModule
 
     datamodule = LaserFlowDataModule.from_config(data_config)
     loader = datamodule.train_dataloader()
     iterator = iter(loader)
-    batches = [next(iterator)]  # worker start-up is not timed
+    first = next(iterator)  # worker start-up is not timed
     samples = 0
     start = time.perf_counter()
     for _ in range(settings.loader_batches):
@@ -581,22 +662,53 @@ def _loader_throughput(data_config: dict[str, Any], settings: BenchSettings) -> 
             iterator = iter(loader)
             batch = next(iterator)
         samples += batch.batch_size
-        if len(batches) < settings.train_steps + 1:
-            batches.append(batch)
-    return samples / (time.perf_counter() - start), batches, datamodule
+    seconds = time.perf_counter() - start
+    del iterator, loader  # stop the workers before anything else is timed
+    return samples / seconds, first, datamodule
 
 
-def training_section(settings: BenchSettings, log: Callable[[str], None]) -> dict[str, Any]:
+# The in-tree switch back to the code paths before the speed work (issue 14): NCHW convolutions.
+LEVERS_OFF = ("trainer.runtime.channels_last=false",)
+TRAIN_VARIANTS = ("current", "levers_off", "baseline", "compile")
+
+
+def _data_overrides(settings: BenchSettings) -> list[str]:
+    """Hydra overrides that point the default data config at the benchmark's simulated split."""
+    overrides: list[str] = []
+    if settings.loader_workers is not None:
+        overrides.append(f"data.num_workers={settings.loader_workers}")
+    if settings.data_sensor is not None:
+        sensor = settings.data_sensor
+        elevations = ",".join(repr(float(e)) for e in sensor.elevations_deg)
+        overrides.append(f"data.sensor={{name:'{sensor.name}',elevations_deg:[{elevations}],width:{sensor.width},"
+                         f"max_range:{float(sensor.max_range)}}}")  # fmt: skip
+    return overrides
+
+
+def run_train_probe(tree: Path, settings: BenchSettings, overrides: Sequence[str], out: Path) -> dict[str, Any]:
+    """Training throughput of the source tree ``tree`` (:mod:`lfplatform.bench.train_probe`), in a fresh process."""
+    import subprocess
+
+    command = [
+        sys.executable, str(Path(__file__).with_name("train_probe.py")), "--tree", str(tree),
+        "--steps", str(settings.train_warmup + settings.train_steps), "--warmup-steps", str(settings.train_warmup),
+        "--cache", str(settings.data_cache.resolve()), "--scenes", str(settings.data_scenes),
+        "--sweeps", str(settings.data_sweeps), "--seed", str(settings.seed), "--out", str(out),
+    ]  # fmt: skip
+    for override in [*_data_overrides(settings), *overrides]:
+        command += ["--override", override]
+    completed = subprocess.run(command, capture_output=True, text=True)
+    if completed.returncode != 0:
+        tail = (completed.stderr or completed.stdout).strip().splitlines()[-1:] or ["no output"]
+        raise RuntimeError(f"training probe of {tree} failed ({completed.returncode}): {tail[0]}")
+    return json.loads(out.read_text())
+
+
+def _train_step_flops(datamodule: Any, batch: Any, settings: BenchSettings) -> int:
+    """FLOPs (convolutions and matmuls) of one forward + backward of the default config on ``batch``."""
     from lfplatform.losses import LaserFlowLoss
     from lfplatform.registry import CURRICULUM
-    from lfplatform.training.optim import build_optimizer
 
-    log("training: simulating the loader's scenes (cached in %s)" % settings.data_cache)
-    data_config = default_data_config(settings)
-    uncached_sps, batches, datamodule = _loader_throughput({**data_config, "cache_sweeps": 0}, settings)
-    cached_sps, _, _ = _loader_throughput(data_config, settings)
-
-    log("training: optimiser steps of the default config")
     model = model_config("small")
     curriculum_options = _load("curriculum", "uncertainty")
     torch.manual_seed(settings.seed)
@@ -604,35 +716,63 @@ def training_section(settings: BenchSettings, log: Callable[[str], None]) -> dic
         _load("fusion", "proposed"), model["backbone"], _load("head", "vehicle"),
         in_channels=datamodule.in_channels, num_sweeps=datamodule.num_sweeps,
         num_time_steps=datamodule.time_steps, sensor=datamodule.sensor,
-    ).to(settings.device).train()  # fmt: skip
-    curriculum_cls = CURRICULUM.get(curriculum_options.pop("name"))
-    curriculum = curriculum_cls(num_time_steps=datamodule.time_steps, **curriculum_options)
-    loss_fn = LaserFlowLoss(**model["loss"])
-    optimizer = build_optimizer(network.parameters(), model["optimizer"])
+    ).train()  # fmt: skip
+    curriculum = CURRICULUM.get(curriculum_options.pop("name"))(num_time_steps=datamodule.time_steps,
+                                                                 **curriculum_options)  # fmt: skip
     classes = network.classes
-    lookup = torch.tensor([classes.index(n) if n in classes else 0 for n in CLASS_NAMES], device=settings.device)
-    clip = float(_load("trainer", "cpu").get("gradient_clip_val") or 0.0)
-    on_device = [b.to(settings.device) for b in batches]
-
-    def train_step(batch) -> None:
-        losses = loss_fn(network(batch), batch, lookup[batch.cls], curriculum)
-        optimizer.zero_grad(set_to_none=True)
+    lookup = torch.tensor([classes.index(n) if n in classes else 0 for n in CLASS_NAMES])
+    with FlopCounterMode(display=False) as counter:
+        losses = LaserFlowLoss(**model["loss"])(network(batch), batch, lookup[batch.cls], curriculum)
         losses["total"].backward()
-        if clip > 0:
-            torch.nn.utils.clip_grad_norm_(network.parameters(), clip)
-        optimizer.step()
+    return int(counter.get_total_flops())
 
-    train_step(on_device[0])  # warm-up
-    _synchronize(settings.device)
-    start = time.perf_counter()
-    trained = 0
-    for step in range(settings.train_steps):
-        batch = on_device[1 + step % (len(on_device) - 1)] if len(on_device) > 1 else on_device[0]
-        train_step(batch)
-        trained += batch.batch_size
-    _synchronize(settings.device)
-    train_seconds = time.perf_counter() - start
-    train_sps = trained / train_seconds
+
+def training_section(settings: BenchSettings, log: Callable[[str], None]) -> dict[str, Any]:
+    log("training: simulating the loader's scenes (cached in %s)" % settings.data_cache)
+    data_config = default_data_config(settings)
+    uncached_sps, first_batch, datamodule = _loader_throughput({**data_config, "cache_sweeps": 0}, settings)
+    cached_sps, _, _ = _loader_throughput(data_config, settings)
+    step_flops = _train_step_flops(datamodule, first_batch, settings)
+
+    this_tree = Path(__file__).resolve().parents[3]
+    variants: dict[str, tuple[Path, tuple[str, ...]]] = {"current": (this_tree, ())}
+    if "levers_off" in settings.train_variants:
+        variants["levers_off"] = (this_tree, LEVERS_OFF)
+    if settings.baseline is not None and "baseline" in settings.train_variants:
+        variants["baseline"] = (settings.baseline, ())
+    if "compile" in settings.train_variants:
+        variants["compile"] = (this_tree, ("trainer.runtime.compile=true",))
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in variants}
+    errors: dict[str, str] = {}
+    with tempfile.TemporaryDirectory(prefix="lfbench-probe-") as folder:
+        for round_index in range(settings.train_rounds):  # interleaved: every round runs every variant once
+            for name, (tree, overrides) in variants.items():
+                if name in errors:
+                    continue
+                log(f"training: round {round_index + 1}/{settings.train_rounds}, {name} ({tree})")
+                try:
+                    runs[name].append(run_train_probe(tree, settings, overrides, Path(folder) / f"{name}.json"))
+                except RuntimeError as error:  # e.g. torch.compile without a working compiler: a result, not a crash
+                    errors[name] = str(error)
+    rows = {}
+    for name, results in runs.items():
+        if not results:
+            continue
+        per_round = [r["samples_per_s"] for r in results]
+        tree, overrides = variants[name]
+        rows[name] = {
+            "tree": str(tree), "overrides": list(overrides), "samples_per_s": statistics.median(per_round),
+            "per_round_samples_per_s": per_round, "seconds_per_step": statistics.median(r["seconds_per_step"]
+                                                                                      for r in results),
+            "torch_threads": results[0]["torch_threads"], "runtime": results[0]["runtime"],
+        }  # fmt: skip
+    current = rows["current"]["samples_per_s"]
+    for name, row in rows.items():  # current / variant, per round (the rounds ran back to back)
+        ratios = [a / b for a, b in zip(rows["current"]["per_round_samples_per_s"], row["per_round_samples_per_s"])]
+        row["current_over_this"] = statistics.median(ratios)
+        row["per_round_current_over_this"] = ratios
+    matmul = matmul_gflops(torch.device("cpu") if settings.device.type == "cpu" else settings.device)
+    step_gflops = step_flops / 1e9 * current / datamodule.batch_size
     return {
         "data_config": "sim_small",
         "sensor": datamodule.sensor.name,
@@ -641,15 +781,58 @@ def training_section(settings: BenchSettings, log: Callable[[str], None]) -> dic
         "train_scenes": settings.data_scenes,
         "sweeps_per_scene": settings.data_sweeps,
         "train_steps": settings.train_steps,
+        "train_warmup_steps": settings.train_warmup,
+        "train_rounds": settings.train_rounds,
         "loader_batches": settings.loader_batches,
-        "train_samples_per_s": train_sps,
+        "variants": rows,
+        "variant_errors": errors,
+        "train_samples_per_s": current,
+        "train_step_gflop": step_flops / 1e9,
+        "train_step_gflops_per_s": step_gflops,
+        "matmul_gflops_per_s": matmul["gflops_per_s"],
+        "train_step_matmul_share": step_gflops / matmul["gflops_per_s"],
         "loader_samples_per_s": uncached_sps,
         "loader_samples_per_s_with_image_cache": cached_sps,
         "image_cache_sweeps": int(data_config["cache_sweeps"]),
-        "loader_to_train_ratio": uncached_sps / train_sps,
+        "loader_to_train_ratio": uncached_sps / current,
         "target_ratio": 2.0,
-        "meets_target": bool(uncached_sps >= 2.0 * train_sps),
+        "meets_target": bool(uncached_sps >= 2.0 * current),
     }
+
+
+# ------------------------------------------------------------------------------------------ end to end
+def _timed_fit(steps: int, settings: BenchSettings, folder: Path) -> float:
+    """Wall seconds of ``lfplatform fit trainer.max_steps=steps`` on the benchmark's data, in a fresh process."""
+    import subprocess
+
+    overrides = [
+        f"trainer.max_steps={steps}", f"output_root={folder}", f"run_name=fit{steps}", "logger=csv",
+        f"seed={settings.seed}", f"data.source.cache_dir={settings.data_cache.resolve()}",
+        f"data.source.num_scenes={{train: {settings.data_scenes}, val: 1, test: 1}}",
+        f"data.source.sim.num_sweeps={settings.data_sweeps}", *_data_overrides(settings),
+    ]  # fmt: skip
+    command = [sys.executable, "-c", "import sys; from lfplatform.cli import main; main(sys.argv[1:])", "fit",
+               *overrides]  # fmt: skip
+    start = time.perf_counter()
+    completed = subprocess.run(command, capture_output=True, text=True)
+    seconds = time.perf_counter() - start
+    if completed.returncode != 0:
+        tail = (completed.stderr or completed.stdout).strip().splitlines()[-1:] or ["no output"]
+        raise RuntimeError(f"lfplatform fit trainer.max_steps={steps} failed ({completed.returncode}): {tail[0]}")
+    return seconds
+
+
+def fit_section(settings: BenchSettings, log: Callable[[str], None]) -> dict[str, Any]:
+    """``lfplatform fit`` itself at two step counts; samples/s from the difference (start-up and the final
+    validation cancel). The number the training section's probe is checked against."""
+    low, high = settings.fit_steps
+    with tempfile.TemporaryDirectory(prefix="lfbench-fit-") as folder:
+        log(f"fit: lfplatform fit at {low} and {high} steps")
+        seconds = {low: _timed_fit(low, settings, Path(folder)), high: _timed_fit(high, settings, Path(folder))}
+    batch_size = int(compose_config().data.batch_size)
+    samples_per_s = (high - low) * batch_size / (seconds[high] - seconds[low])
+    return {"steps": [low, high], "seconds": [seconds[low], seconds[high]], "batch_size": batch_size,
+            "samples_per_s": samples_per_s}  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------ compute
@@ -818,20 +1001,44 @@ def _latency_markdown(latency: Mapping[str, Any], compute: Mapping[str, Any] | N
         _row("network (fusion to heads)", *(_fmt(latency[n]["network_ms"]) for n in names)),
         _row("peak memory (MiB)", *(_fmt(latency[n]["peak_memory_mib"]) for n in names)),
         _row("detections (decode input: ground-truth classes)", *(latency[n]["detections"] for n in names)),
+        _row("range image per sweep (of the S+1 in range_images)",
+             *(_fmt(latency[n]["range_images_per_sweep_ms"]) for n in names)),
+        _row("network forward", *(_fmt(latency[n]["forward_ms"]) for n in names)),
+        _row("network forward, BatchNorm folded", *(_fmt(latency[n]["forward_folded_ms"]) for n in names)),
+        _row("folded - unfolded outputs, max abs", *(f"{latency[n]['folded_max_abs_difference']:.1e}" for n in names)),
         "",
         f"Peak memory: {latency[names[0]]['peak_memory_method']}.",
         "",
         "## FLOPs and achieved throughput",
         "",
-        _row("stage", *(f"{n} {unit}" for n in names for unit in ("GFLOP", "GFLOP/s"))),
-        "|---|" + "---:|" * (2 * len(names)),
+        _row("stage", *(f"{n} {unit}" for n in names for unit in ("GFLOP", "GFLOP/s", "% of matmul",
+                                                                     "% of time"))),
+        "|---|" + "---:|" * (4 * len(names)),
     ]
+    reference = compute["gflops_per_s"] if compute else None
+
+    def share(rate: float | None) -> str:
+        return f"{100 * rate / reference:.0f}%" if rate is not None and reference else "-"
+
     for stage in stages:
-        if any(latency[n]["gflop"][stage] >= 0.005 for n in names):  # leave out stages without convolutions
-            cells = [(_fmt(latency[n]["gflop"][stage], 2), _fmt(latency[n]["gflops_per_s"].get(stage))) for n in names]
-            lines.append(_row(stage, *(cell for pair in cells for cell in pair)))
-    totals = [(_fmt(latency[n]["network_gflop"], 2), _fmt(latency[n]["network_gflops_per_s"])) for n in names]
-    lines.append(_row("**network**", *(cell for pair in totals for cell in pair)))
+        cells = []
+        for n in names:
+            rate = latency[n]["gflops_per_s"].get(stage)
+            time_share = f"{100 * latency[n]['stages_ms'][stage] / latency[n]['end_to_end_ms']:.0f}%"
+            cells += [_fmt(latency[n]["gflop"][stage], 2), _fmt(rate), share(rate), time_share]
+        lines.append(_row(stage, *cells))
+    totals = []
+    for n in names:
+        totals += [_fmt(latency[n]["network_gflop"], 2), _fmt(latency[n]["network_gflops_per_s"]),
+                   share(latency[n]["network_gflops_per_s"]),
+                   f"{100 * latency[n]['network_ms'] / latency[n]['end_to_end_ms']:.0f}%"]  # fmt: skip
+    lines.append(_row("**network**", *totals))
+    lines += ["", _row("sensor", "points", "build_range_image (ms)", "numpy lexsort reference (ms)", "ratio",
+                       "target", "same pixels"), "|---|---:|---:|---:|---:|---|---|"]  # fmt: skip
+    for n in names:
+        r = latency[n]["range_image"]
+        lines.append(_row(n, r["points"], _fmt(r["build_ms"]), _fmt(r["numpy_lexsort_ms"]), f"{r['ratio']:.2f}x",
+                          "<= 1.2x: " + ("met" if r["ratio"] <= 1.2 else "NOT met"), r["same_pixels_as_reference"]))
     if compute:
         shares = ", ".join(
             f"{n} {100 * latency[n]['network_gflops_per_s'] / compute['gflops_per_s']:.0f}%" for n in names
@@ -858,10 +1065,40 @@ def _streaming_markdown(streaming: Mapping[str, Any]) -> list[str]:
     return lines + [""]
 
 
+VARIANT_LABELS = {
+    "current": "this checkout, as configured",
+    "levers_off": "this checkout, speed levers off (%s)" % " ".join(LEVERS_OFF),
+    "baseline": "baseline checkout",
+    "compile": "this checkout, trainer.runtime.compile=true",
+}
+
+
 def _training_markdown(training: Mapping[str, Any]) -> list[str]:
     target = "met" if training["meets_target"] else "NOT met"
-    return [
-        "## Training vs data-loader throughput (default config)",
+    lines = [
+        "## Training throughput (default config, `lfplatform fit`'s loop)",
+        "",
+        _row("variant", "samples/s", "s per step", "per round (samples/s)", "current / this", "torch threads"),
+        "|---|---:|---:|---|---:|---:|",
+    ]
+    for name, row in training["variants"].items():
+        label = VARIANT_LABELS.get(name, name) + (f": `{row['tree']}`" if name == "baseline" else "")
+        lines.append(_row(label, _fmt(row["samples_per_s"], 2), _fmt(row["seconds_per_step"], 2),
+                          ", ".join(_fmt(v, 2) for v in row["per_round_samples_per_s"]),
+                          f"{_fmt(row['current_over_this'], 2)}x", row["torch_threads"]))  # fmt: skip
+    for name, error in training.get("variant_errors", {}).items():
+        lines.append(_row(VARIANT_LABELS.get(name, name), "failed", "-", error, "-", "-"))
+    lines += [
+        "",
+        f"Each run is a fresh process running `lightning.Trainer.fit` as `lfplatform fit` does (loader workers, "
+        f"gradient clipping, scheduler, callbacks, CSV logging; no validation): {training['train_steps']} timed "
+        f"optimiser steps after {training['train_warmup_steps']} untimed ones; {training['train_rounds']} rounds, "
+        "each running every variant once in turn, median reported; *current / this* is the median of the "
+        "per-round ratios. "
+        f"A training step (forward + backward, batch {training['batch_size']}) is {_fmt(training['train_step_gflop'], 1)} "
+        f"GFLOP: {_fmt(training['train_step_gflops_per_s'], 1)} GFLOP/s at the current rate, "
+        f"{100 * training['train_step_matmul_share']:.0f}% of this run's {_fmt(training['matmul_gflops_per_s'])} "
+        "GFLOP/s fp32 matmul.",
         "",
         _row("training (samples/s)", "loader, no image cache (samples/s)", "loader / training", "target",
              f"loader, {training['image_cache_sweeps']}-image cache (samples/s)"),
@@ -872,12 +1109,28 @@ def _training_markdown(training: Mapping[str, Any]) -> list[str]:
         "",
         f"Data `{training['data_config']}` ({training['sensor']}), batch {training['batch_size']}, "
         f"{training['num_workers']} loader workers, {training['train_scenes']} scenes of "
-        f"{training['sweeps_per_scene']} sweeps; {training['train_steps']} optimiser steps, "
-        f"{training['loader_batches']} loader batches. The ratio uses the loader without the range-image cache: "
-        "the default train split (16 scenes x 50 sweeps) is far larger than the cache, which holds all of this "
-        "small split.",
+        f"{training['sweeps_per_scene']} sweeps; {training['loader_batches']} loader batches. The ratio uses the "
+        "loader without the range-image cache: the default train split (24 scenes x 50 sweeps) is far larger "
+        "than the cache, which holds all of this small split.",
         "",
     ]  # fmt: skip
+    return lines
+
+
+def _fit_markdown(fit: Mapping[str, Any], training: Mapping[str, Any] | None) -> list[str]:
+    low, high = fit["steps"]
+    lines = [
+        "## End to end: `lfplatform fit`",
+        "",
+        f"`lfplatform fit trainer.max_steps={low}` took {_fmt(fit['seconds'][0])} s and `max_steps={high}` "
+        f"{_fmt(fit['seconds'][1])} s: {_fmt(fit['samples_per_s'], 2)} samples/s over the {high - low} steps in "
+        f"between (batch {fit['batch_size']}; start-up and the final validation cancel).",
+    ]
+    if training:
+        ratio = training["train_samples_per_s"] / fit["samples_per_s"]
+        lines[-1] += f" The training section's current variant: {_fmt(training['train_samples_per_s'], 2)} " \
+                     f"samples/s ({ratio:.2f}x of it)."
+    return lines + [""]
 
 
 def _cuda_markdown(cuda: Mapping[str, Any]) -> list[str]:
@@ -943,6 +1196,8 @@ def to_markdown(results: Mapping[str, Any]) -> str:
                          ("cuda", _cuda_markdown), ("scaling", _scaling_markdown)):  # fmt: skip
         if results.get(name):
             lines += render(results[name])
+    if results.get("fit"):
+        lines += _fit_markdown(results["fit"], results.get("training"))
     return "\n".join(lines)
 
 
@@ -980,6 +1235,7 @@ def run_benchmark(settings: BenchSettings, command: str, log: Callable[[str], No
         "compute": lambda s, _: matmul_gflops(s.device),
         "cuda": cuda_section,
         "scaling": scaling_section,
+        "fit": fit_section,
     }
     for name in SECTIONS:
         if name in settings.sections:
