@@ -129,6 +129,23 @@ CONFIG_CASES = [
     ("trainer.max_steps=abc", [*FIT, "trainer.max_steps=abc"], ["trainer.max_steps must be an integer", "'abc'"]),
     ("trainer.log_every_n_steps=1.5", [*FIT, "trainer.log_every_n_steps=1.5"], ["trainer.log_every_n_steps must be an integer"]),
     ("trainer.accelerator=tpu9", [*FIT, "trainer.accelerator=tpu9"], ["invalid trainer config", "tpu9"]),
+    ("seed=abc", [*FIT, "seed=abc"], ["seed must be an integer, got 'abc'"]),
+    ("seed=-5", [*FIT, "seed=-5"], ["seed must lie in [0, 4.29497e+09], got -5"]),
+    ("model.optimizer.name=sgdx", [*FIT, "model.optimizer.name=sgdx"], ["unknown optimizer 'sgdx'", "adamw"]),
+    ("model.optimizer.lr=-1", [*FIT, "model.optimizer.lr=-1"], ["model.optimizer.lr must lie in (0, inf), got -1"]),
+    ("model.optimizer.weight_decay=abc", [*FIT, "model.optimizer.weight_decay=abc"], ["model.optimizer.weight_decay must be a number"]),
+    ("model.scheduler.decay=nope", [*FIT, "model.scheduler.decay=nope"], ["unknown lr decay 'nope'", "cosine"]),
+    ("model.scheduler.warmup_steps=-3", [*FIT, "model.scheduler.warmup_steps=-3"], ["model.scheduler.warmup_steps must lie in [0, inf)"]),
+    ("model.scheduler.gamma=0", [*FIT, "model.scheduler.gamma=0"], ["model.scheduler.gamma must lie in (0, 1]"]),
+    ("model.postprocess.score_threshold=abc", [*FIT, "model.postprocess.score_threshold=abc"], ["model.postprocess.score_threshold must be a number"]),
+    ("model.postprocess.nms_iou=5", [*FIT, "model.postprocess.nms_iou=5"], ["model.postprocess.nms_iou must lie in [0, 1], got 5"]),
+    ("model.postprocess.max_objects=0", [*FIT, "model.postprocess.max_objects=0"], ["model.postprocess.max_objects must lie in [1, inf)"]),
+    ("evaluation.forecast_times=abc", [*FIT, "evaluation.forecast_times=abc"], ["evaluation.forecast_times must be a non-empty list"]),
+    ("evaluation.forecast_times=[9.0]", [*FIT, "evaluation.forecast_times=[9.0]"], ["9 s, beyond the 3 s the model forecasts"]),
+    ("evaluation.ap_iou.vehicle=2", [*FIT, "evaluation.ap_iou.vehicle=2"], ["evaluation.ap_iou.vehicle must lie in (0, 1], got 2"]),
+    ("evaluation.forecast_recall.vehicle=abc", [*FIT, "evaluation.forecast_recall.vehicle=abc"], ["evaluation.forecast_recall.vehicle must be a number"]),
+    ("evaluation.forecast_iou=0", [*FIT, "evaluation.forecast_iou=0"], ["evaluation.forecast_iou must lie in (0, 1]"]),
+    ("evaluation.log_images=-1", [*FIT, "evaluation.log_images=-1"], ["evaluation.log_images must lie in [0, inf)"]),
     ("checkpoint_every_n_steps=-1", [*FIT, "checkpoint_every_n_steps=-1"], ["checkpoint_every_n_steps must be an integer >= 0"]),
     ("Hydra: could not override", [*FIT, "fusion.chanels=3"], ["Could not override 'fusion.chanels'", "+fusion.chanels=3"]),
     ("Hydra: could not override a top key", [*FIT, "chkpt_path=x"], ["Could not override 'chkpt_path'"]),
@@ -725,7 +742,8 @@ def _corrupt(kind: str, good: bytes) -> bytes:
     }[kind]
 
 
-MCAP_CLI = ["data=mcap", "data.sensor=small", "data.num_sweeps=3", "data.future_steps=2", "data.num_workers=0",
+MCAP_CLI = ["data=mcap", "data.sensor=small", "data.num_sweeps=3", "data.future_steps=2", "data.future_interval=0.5",
+            "evaluation.forecast_times=[0.0,1.0]", "data.num_workers=0",
             "data.batch_size=2", "model.backbone.channels=8", "model.backbone.num_stages=2", "trainer.max_steps=1",
             "logger=csv"]
 

@@ -411,8 +411,10 @@ def run(command: str, cfg: DictConfig) -> None:
     forecast = cfg.evaluation.get("forecast", "model")
     if forecast not in FORECASTS:
         raise ConfigValueError(f"evaluation.forecast={forecast} is not a forecast; use one of {', '.join(FORECASTS)}")
+    from lfplatform.training.config_checks import check_run_config, check_seed
+
     run_dir = run_directory()
-    L.seed_everything(int(cfg.seed), workers=True)
+    L.seed_everything(check_seed(cfg.seed), workers=True)
     checkpoint = resolve_checkpoint(cfg)
     # Read (weights_only) and checked before anything else runs; Lightning reads it again with weights_only too.
     loaded = load_checkpoint(checkpoint) if checkpoint is not None else None
@@ -422,6 +424,7 @@ def run(command: str, cfg: DictConfig) -> None:
             "best-*.ckpt that `lfplatform fit` wrote"
         )
     cfg = model_config_for(cfg, loaded, command, _task_overrides())
+    check_run_config(OmegaConf.to_container(cfg, resolve=True))  # values read only at the first step / validation
     datamodule = build_datamodule(cfg)
     module = build_module(cfg, datamodule)
     trainer = build_trainer(cfg, run_dir, command)

@@ -1,0 +1,114 @@
+"""Up-front checks of the config values that are otherwise read late: the seed, the optimiser and learning-rate
+schedule (read at the first step, the decay only after the warm-up), the post-processing and the evaluation
+protocol (read at the first validation, after training). A wrong value fails before anything runs, in one line
+that names the key."""
+
+from __future__ import annotations
+
+import inspect
+import math
+import numbers
+from typing import Any, Mapping
+
+from lfplatform.errors import UserError
+
+OPTIMIZERS = ("adamw", "adam")
+DECAYS = ("cosine", "exponential", "constant")
+
+
+class ConfigCheckError(UserError, ValueError):
+    """A config value out of its range or of the wrong type."""
+
+
+def _number(key: str, value: Any, low: float | None = None, high: float | None = None, *, low_open: bool = False,
+            integer: bool = False) -> float:
+    kind = "an integer" if integer else "a number"
+    wrong_type = isinstance(value, bool) or not isinstance(value, numbers.Real) or (
+        integer and not isinstance(value, numbers.Integral))
+    if wrong_type or not math.isfinite(float(value)):
+        raise ConfigCheckError(f"{key} must be {kind}, got {value!r}")
+    value = float(value)
+    too_low = low is not None and (value <= low if low_open else value < low)
+    if too_low or (high is not None and value > high):
+        lo = "" if low is None else f"{'(' if low_open else '['}{low:g}"
+        hi = "inf)" if high is None else f"{high:g}]"
+        raise ConfigCheckError(f"{key} must lie in {lo}, {hi}, got {value:g}")
+    return value
+
+
+def _mapping(key: str, value: Any) -> Mapping[str, Any]:
+    if not isinstance(value, Mapping):
+        raise ConfigCheckError(f"{key} must be a mapping of class name to value, got {value!r}")
+    return value
+
+
+def check_seed(seed: Any) -> int:
+    return int(_number("seed", seed, 0, 2**32 - 1, integer=True))
+
+
+def check_optimization(optimizer: Mapping[str, Any], scheduler: Mapping[str, Any]) -> None:
+    """``model.optimizer`` (name, lr, weight_decay) and ``model.scheduler`` (warmup_steps, decay, min_lr_ratio,
+    gamma, decay_every), as :mod:`lfplatform.training.optim` reads them."""
+    name = optimizer.get("name", "adamw")
+    if name not in OPTIMIZERS:
+        raise ConfigCheckError(f"unknown optimizer '{name}'; use model.optimizer.name={' or '.join(OPTIMIZERS)}")
+    _number("model.optimizer.lr", optimizer.get("lr"), 0.0, low_open=True)
+    _number("model.optimizer.weight_decay", optimizer.get("weight_decay", 0.0), 0.0)
+    _number("model.scheduler.warmup_steps", scheduler.get("warmup_steps", 0), 0, integer=True)
+    decay = scheduler.get("decay", "cosine")
+    if decay not in DECAYS:
+        raise ConfigCheckError(f"unknown lr decay '{decay}'; use model.scheduler.decay={', '.join(DECAYS)}")
+    _number("model.scheduler.min_lr_ratio", scheduler.get("min_lr_ratio", 0.0), 0.0, 1.0)
+    _number("model.scheduler.gamma", scheduler.get("gamma", 0.99), 0.0, 1.0, low_open=True)
+    _number("model.scheduler.decay_every", scheduler.get("decay_every", 1), 1, integer=True)
+
+
+def check_postprocess(postprocess: Mapping[str, Any]) -> None:
+    """``model.postprocess``: the keyword arguments of :func:`lfplatform.decode.postprocess.detect_objects`."""
+    from lfplatform.decode.postprocess import detect_objects
+
+    known = {name for name, p in inspect.signature(detect_objects).parameters.items() if p.kind is p.KEYWORD_ONLY}
+    unknown = sorted(set(postprocess) - known)
+    if unknown:
+        raise ConfigCheckError(f"unknown model.postprocess keys {unknown}; expected a subset of {sorted(known)}")
+    ranges = {"score_threshold": (0.0, 1.0, False, False), "nms_iou": (0.0, 1.0, False, False),
+              "bandwidth": (0.0, None, True, False), "max_objects": (1, None, False, True)}
+    for key, (low, high, low_open, integer) in ranges.items():
+        if key in postprocess:
+            _number(f"model.postprocess.{key}", postprocess[key], low, high, low_open=low_open, integer=integer)
+
+
+def check_evaluation(evaluation: Mapping[str, Any], horizon_s: float) -> None:
+    """The evaluation protocol's values: IoU thresholds and recall points in (0, 1], forecast times within the
+    forecast horizon (``future_steps * future_interval`` seconds), ``log_images`` a count."""
+    for group in ("ap_iou", "forecast_recall"):
+        for name, value in _mapping(f"evaluation.{group}", evaluation.get(group, {})).items():
+            _number(f"evaluation.{group}.{name}", value, 0.0, 1.0, low_open=True)
+    if "forecast_iou" in evaluation:
+        _number("evaluation.forecast_iou", evaluation["forecast_iou"], 0.0, 1.0, low_open=True)
+    times = evaluation.get("forecast_times", [])
+    if isinstance(times, (str, bytes)) or not isinstance(times, (list, tuple)) or not times:
+        raise ConfigCheckError(f"evaluation.forecast_times must be a non-empty list of seconds, got {times!r}")
+    for t in times:
+        _number("evaluation.forecast_times", t, 0.0)
+        if float(t) > horizon_s + 1e-9:
+            raise ConfigCheckError(
+                f"evaluation.forecast_times holds {float(t):g} s, beyond the {horizon_s:g} s the model forecasts "
+                "(data.future_steps x data.future_interval); drop it or forecast further"
+            )
+    if "log_images" in evaluation:
+        _number("evaluation.log_images", evaluation["log_images"], 0, integer=True)
+
+
+def check_run_config(cfg: Mapping[str, Any]) -> None:
+    """All of the above on a resolved run config (plain containers)."""
+    check_seed(cfg.get("seed", 0))
+    model = cfg.get("model") or {}
+    check_optimization(model.get("optimizer") or {}, model.get("scheduler") or {})
+    check_postprocess(model.get("postprocess") or {})
+    data = cfg.get("data") or {}
+    steps, interval = data.get("future_steps", 6), data.get("future_interval", 0.5)
+    valid = all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in (steps, interval))
+    # an invalid forecast layout is the data module's to report
+    horizon = float(steps) * float(interval) if valid and steps >= 0 and interval > 0 else math.inf
+    check_evaluation(cfg.get("evaluation") or {}, horizon)
