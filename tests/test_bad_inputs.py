@@ -208,6 +208,18 @@ def test_a_bug_is_not_reported_as_a_user_error(cli, monkeypatch):
         cli([*FIT])
 
 
+@pytest.mark.parametrize("code,text", [(28, "No space left on device"), (13, "Permission denied"), (30, "Read-only file system")])
+def test_a_full_disk_or_forbidden_folder_is_one_line(cli, monkeypatch, code, text):
+    from lfplatform.training import commands
+
+    def full(command, cfg):
+        raise OSError(code, os.strerror(code), "/data/run/checkpoints/last.ckpt")
+
+    monkeypatch.setattr(commands, "run", full)
+    line = cli([*FIT]).one_line_error()
+    assert text in line and "/data/run/checkpoints/last.ckpt" in line and "output_root" in line
+
+
 def test_one_line_collapses_worker_tracebacks_and_omegaconf_detail():
     worker = ("Caught DataConfigError in DataLoader worker process 0.\nOriginal Traceback (most recent call last):\n"
               '  File "x.py", line 1, in f\n    raise DataConfigError("a.mcap was recorded with sensor x")\n'

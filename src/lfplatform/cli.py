@@ -14,6 +14,7 @@ prints the traceback before that line. Anything else is a bug: a traceback and e
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import re
@@ -164,10 +165,18 @@ def _run_hydra(command: str) -> None:
         raise failed[0]
 
 
+# What the machine, not the code, got wrong: a full disk or quota, a read-only or forbidden folder.
+_ENVIRONMENT_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM}
+
+
 def user_error_message(error: BaseException) -> str | None:
     """The one-line message of a user-facing error, or None for anything else (a bug)."""
     if isinstance(error, UserError):
         return one_line(str(error))
+    if isinstance(error, OSError) and error.errno in _ENVIRONMENT_ERRNOS:
+        where = f" ({error.filename})" if error.filename else ""
+        return (f"{error.strerror or error}{where}; free space, fix the permissions, or point output_root / "
+                "LFPLATFORM_CACHE / out= elsewhere")
     if "hydra" in sys.modules:
         from hydra.errors import CompactHydraException
 
