@@ -818,3 +818,15 @@ def test_a_kill_while_last_ckpt_is_written_leaves_the_previous_one(tmp_path, mon
         save_last_checkpoint(trainer, folder)
     assert (folder / LAST).read_bytes() == before
     assert torch.load(folder / LAST, weights_only=True)["global_step"] == 2
+
+
+def test_sensors_equal_to_rounding_are_the_same_sensor():
+    from lfplatform.data.datamodule import same_sensor
+    from lfplatform.data.sensor import SensorSpec
+
+    small = SensorSpec.preset("small")
+    assert same_sensor(small, dataclasses.replace(small, name="renamed"))
+    assert same_sensor(small, dataclasses.replace(small, elevations_deg=tuple(e + 1e-9 for e in small.elevations_deg)))
+    assert not same_sensor(small, dataclasses.replace(small, width=256))
+    assert not same_sensor(small, dataclasses.replace(small, max_range=small.max_range + 1))
+    assert not same_sensor(small, SensorSpec.preset("hdl64e"))

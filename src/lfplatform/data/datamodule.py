@@ -67,9 +67,11 @@ def describe_sensor(sensor: SensorSpec) -> str:
 
 
 def same_sensor(a: SensorSpec, b: SensorSpec) -> bool:
-    """Whether two sensors give the same range images (every field but the name)."""
-    fields = lambda s: {k: v for k, v in s.to_dict().items() if k != "name"}  # noqa: E731
-    return fields(a) == fields(b)
+    """Whether two sensors give the same range images: every field but the name, floats to rounding."""
+    if a.width != b.width or a.height != b.height:
+        return False
+    floats = lambda s: np.array([*s.elevations_deg, s.rotation_hz, s.max_range, s.min_range, *s.mount])  # noqa: E731
+    return bool(np.allclose(floats(a), floats(b), rtol=1e-9, atol=1e-6))
 
 
 def check_scene_sensor(path: Path, scene: Scene, sensor: SensorSpec) -> None:
