@@ -830,3 +830,29 @@ def test_sensors_equal_to_rounding_are_the_same_sensor():
     assert not same_sensor(small, dataclasses.replace(small, width=256))
     assert not same_sensor(small, dataclasses.replace(small, max_range=small.max_range + 1))
     assert not same_sensor(small, SensorSpec.preset("hdl64e"))
+
+
+def test_the_non_finite_loss_counter_survives_a_resume(tmp_path):
+    import lightning as L
+
+    from lfplatform.training.checkpointing import LAST, LastCheckpoint, TrainingCounters
+
+    class Counting(type(_WorseningModel.make())):
+        skipped_steps = 0
+
+        def training_step(self, batch, batch_idx):
+            self.skipped_steps += 1  # stands for a step skipped for a non-finite loss
+            return super().training_step(batch, batch_idx)
+
+    def trainer(max_steps: int) -> L.Trainer:
+        return L.Trainer(default_root_dir=str(tmp_path), max_steps=max_steps, val_check_interval=2,
+                         check_val_every_n_epoch=None, limit_val_batches=1, num_sanity_val_steps=0, logger=False,
+                         enable_progress_bar=False, enable_model_summary=False,
+                         callbacks=[LastCheckpoint(tmp_path / "checkpoints"), TrainingCounters()])
+
+    first = Counting()
+    trainer(4).fit(first)
+    assert torch.load(tmp_path / "checkpoints" / LAST, weights_only=True)[TrainingCounters.KEY] == {"skipped_steps": 4}
+    resumed = Counting()
+    trainer(6).fit(resumed, ckpt_path=str(tmp_path / "checkpoints" / LAST), weights_only=True)
+    assert resumed.skipped_steps == 6  # 4 restored + 2 new, not 2

@@ -8,6 +8,9 @@ with ``ModelCheckpoint``.
 
 Each write goes to a hidden temporary beside last.ckpt that rank 0 renames onto it, so a kill during a write
 leaves the previous last.ckpt whole (a leftover temporary is overwritten by the next write).
+
+:class:`TrainingCounters` keeps the module's running counters (``skipped_steps``: steps skipped for a
+non-finite loss) in every checkpoint, so that a resumed run goes on counting instead of starting from 0.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import os
 from pathlib import Path
 
 import lightning as L
-from lightning.pytorch.callbacks import Checkpoint
+from lightning.pytorch.callbacks import Callback, Checkpoint
 
 LAST = "last.ckpt"
 
@@ -65,3 +68,19 @@ class LastCheckpoint(Checkpoint):
         if trainer.sanity_checking or trainer.state.fn != "fit":
             return
         self.save(trainer)
+
+
+class TrainingCounters(Callback):
+    """Saves the module's counters (:data:`COUNTERS`) under ``checkpoint["lfplatform_counters"]`` and restores
+    them when a run resumes from that checkpoint (checkpoints without them leave the counters as they are)."""
+
+    KEY = "lfplatform_counters"
+    COUNTERS = ("skipped_steps",)
+
+    def on_save_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict) -> None:
+        checkpoint[self.KEY] = {name: int(getattr(pl_module, name)) for name in self.COUNTERS if hasattr(pl_module, name)}
+
+    def on_load_checkpoint(self, trainer: L.Trainer, pl_module: L.LightningModule, checkpoint: dict) -> None:
+        for name, value in (checkpoint.get(self.KEY) or {}).items():
+            if name in self.COUNTERS and hasattr(pl_module, name):
+                setattr(pl_module, name, int(value))

@@ -250,7 +250,7 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
     from lfplatform.curriculum.callback import AlphaAnnealing
-    from lfplatform.training.checkpointing import LastCheckpoint
+    from lfplatform.training.checkpointing import LastCheckpoint, TrainingCounters
 
     callbacks: list = [RichProgressBar(leave=True)]
     if command == "fit":
@@ -269,6 +269,7 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
             ),
             # last.ckpt: the latest state, at every validation and every checkpoint_every_n_steps steps
             LastCheckpoint(run_dir / "checkpoints", every_n_steps=every),
+            TrainingCounters(),  # the non-finite-loss counter goes on counting after a resume
             AlphaAnnealing(),
             LearningRateMonitor(logging_interval="step"),
             RichModelSummary(max_depth=2),
