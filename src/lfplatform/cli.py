@@ -181,6 +181,10 @@ def user_error_message(error: BaseException) -> str | None:
         from hydra.errors import CompactHydraException
 
         if isinstance(error, CompactHydraException):
+            unknown = re.match(r"Could not override '([^']+)'", str(error))
+            hint = _unknown_key_hint(unknown[1]) if unknown else ""
+            if hint:
+                return f"Could not override '{unknown[1]}': {hint}"
             # "Could not override 'x.y'. To append to your config use +x.y=1" + omegaconf's "Key 'y' is not in struct"
             parts = [str(error)]
             cause = error.__cause__
@@ -197,6 +201,28 @@ def user_error_message(error: BaseException) -> str | None:
         if isinstance(error, InterpolationResolutionError):
             return one_line(str(error))
     return None
+
+
+def _unknown_key_hint(key: str) -> str:
+    """``fusion has no 'chanels' (did you mean fusion.channels?)`` for an override of a key the config lacks,
+    from the config composed with the command line's other overrides; "" when that cannot be told."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from lfplatform.errors import near_keys
+
+    others = [item for item in sys.argv[1:] if "=" in item and not item.startswith("-")
+              and item.lstrip("+~").split("=", 1)[0] != key]
+    try:
+        GlobalHydra.instance().clear()
+        with initialize_config_dir(config_dir=_config_dir(), version_base="1.3"):
+            config = compose(config_name="lfplatform", overrides=others)
+        where, missing, hint = near_keys(config, key)
+    except Exception:  # a sweep, or another error in the overrides: keep Hydra's message
+        return ""
+    finally:
+        GlobalHydra.instance().clear()
+    return f"{where} has no '{missing}' ({hint})" if where else ""
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -41,3 +41,27 @@ def one_line(message: str) -> str:
         text = re.sub(r"^[A-Za-z_][\w.]*(Error|Exception): ", "", text.strip())
     lines = [line.strip() for line in text.splitlines() if line.strip() and not _NOISE.match(line)]
     return "; ".join(lines).replace(".;", ";")
+
+
+def near_keys(config, key: str) -> tuple[str, str, str]:
+    """For a dotted ``key`` missing from ``config`` (an omegaconf DictConfig): (the deepest existing section,
+    the first missing part, a hint naming the near matches or the section's keys). The section is "" when
+    ``key`` continues below a value rather than a section."""
+    import difflib
+
+    from omegaconf import DictConfig
+
+    parts = key.split(".")
+    node, depth = config, 0
+    while depth < len(parts) - 1 and isinstance(node, DictConfig) and parts[depth] in node:
+        node, depth = node[parts[depth]], depth + 1
+    where = ".".join(parts[:depth]) or "the config"
+    if not isinstance(node, DictConfig):
+        return "", parts[depth], ""
+    keys = sorted(str(k) for k in node.keys())
+    near = difflib.get_close_matches(parts[depth], keys, n=3, cutoff=0.6)
+    if near:
+        hint = f"did you mean {', '.join('.'.join(parts[:depth] + [n]) for n in near)}?"
+    else:
+        hint = f"its keys are {', '.join(keys[:12])}{', ...' if len(keys) > 12 else ''}"
+    return where, parts[depth], hint

@@ -18,7 +18,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from lfplatform.atomic_files import write_text_atomic
-from lfplatform.errors import CheckpointError, UserError
+from lfplatform.errors import CheckpointError, UserError, near_keys
 
 log = logging.getLogger("lfplatform")
 
@@ -351,8 +351,6 @@ def check_added_keys(overrides: list[str]) -> None:
     key must exist in the config composed without them, or lie in a section that checks its own keys
     (``trainer``); group choices (``+fusion=early``) and forced additions (``++key=value``) are not checked.
     Raises ConfigValueError naming the near matches. Needs a running Hydra app (it composes the config)."""
-    import difflib
-
     from hydra import compose
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
@@ -369,24 +367,27 @@ def check_added_keys(overrides: list[str]) -> None:
         key = override.key_or_group
         if OmegaConf.select(reference, key, default=_ABSENT) is not _ABSENT:
             continue
-        parts = key.split(".")
-        node, depth = reference, 0
-        while depth < len(parts) - 1 and isinstance(node, DictConfig) and parts[depth] in node:
-            node, depth = node[parts[depth]], depth + 1
-        where = ".".join(parts[:depth]) or "the config"
-        if not isinstance(node, DictConfig):
-            raise ConfigValueError(f"{override.input_line}: {where} is a value, not a section; drop the +")
-        keys = sorted(str(k) for k in node.keys())
-        near = difflib.get_close_matches(parts[depth], keys, n=3, cutoff=0.6)
-        hint = f"did you mean {', '.join('.'.join(parts[:depth] + [n]) for n in near)}?" if near else (
-            f"its keys are {', '.join(keys[:12])}{', ...' if len(keys) > 12 else ''}")
+        where, missing, hint = near_keys(reference, key)
+        if not where:
+            raise ConfigValueError(f"{override.input_line}: {_value_part(key, reference)} is a value, not a section; "
+                                   "drop the +")
         raise ConfigValueError(
-            f"{override.input_line} adds a key that nothing reads: {where} has no '{parts[depth]}' ({hint}); "
+            f"{override.input_line} adds a key that nothing reads: {where} has no '{missing}' ({hint}); "
             "set an existing key without the + (or ++ to add it anyway)"
         )
 
 
 _ABSENT = object()
+
+
+def _value_part(key: str, config: DictConfig) -> str:
+    """The longest prefix of ``key`` that names a value (not a section) of ``config``."""
+    parts = key.split(".")
+    for depth in range(len(parts), 0, -1):
+        found = OmegaConf.select(config, ".".join(parts[:depth]), default=_ABSENT)
+        if found is not _ABSENT and not isinstance(found, DictConfig):
+            return ".".join(parts[:depth])
+    return key
 
 
 def _task_overrides() -> list[str]:
