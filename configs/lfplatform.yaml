@@ -26,6 +26,11 @@ out: null
 input: test
 output: null
 
+# Training diagnostics on the dashboard: every this many steps, the gradient norm that L_cls and lambda L_reg
+# each send to the shared layers (train/grad_norm_shared_cls|reg; two extra backward passes). 0: off.
+diagnostics:
+  grad_norm_every: 50
+
 evaluation:
   # Region of interest: atg4d (144 x 80 m), nuscenes (100 x 100 m) or full (240 m circle).
   roi: full
@@ -34,6 +39,16 @@ evaluation:
   forecast_recall: {vehicle: 0.8, pedestrian: 0.8, bicycle: 0.6}
   forecast_iou: 0.5
   forecast_times: [0.0, 1.0, 3.0]
+  # Difficulty levels (Waymo's convention) as the fewest LiDAR points in the box at t = 0: AP, recall and L2 are
+  # reported per level ("LEVEL_2/AP/vehicle"); the headline level's figures also go without the prefix
+  # ("AP/vehicle"). levels: {} evaluates every ground truth as one level.
+  levels: {LEVEL_1: 6, LEVEL_2: 1}
+  headline_level: LEVEL_1
+  # Forecast L2 is also split by the ground truth's motion: "moving" when its centre moves at least this many
+  # metres from t = 0 within the reported horizon ("vehicle/l2@3.0s/moving"), else "static".
+  moving_threshold: 1.0
+  # Calibration of the predicted Laplace on the box `corners` (the paper's) or `centres`.
+  calibration_points: corners
   # Forecast that validate/test score: `model`, or `zero_motion` (the detector's t = 0 boxes held still: a
   # reference that shows how much of the L2 error is motion).
   forecast: model

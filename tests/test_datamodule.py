@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader
@@ -229,3 +230,26 @@ def test_generate_dataset_reads_back_through_the_mcap_source(tmp_path):
         (path,) = source.scenes(split)
         scene = source.load(path)
         assert len(scene.sweeps) == 6 and scene.labels is not None and scene.name == f"{split}_000000"
+
+
+def test_sample_strides_and_scene_block_shuffle(logs):
+    from lfplatform.data.sampling import SceneBlockSampler
+
+    full = LaserFlowDataModule.from_config(_mcap_config(logs))
+    strided = LaserFlowDataModule.from_config(
+        _mcap_config(logs, val_sample_stride=3, test_sample_stride=2, shuffle_block_scenes=1)
+    )
+    full.setup("fit"), strided.setup("fit")
+    full.setup("test"), strided.setup("test")
+    for split, stride in (("val", 3), ("test", 2)):
+        every = full.datasets[split].sweep_ids
+        assert strided.datasets[split].sweep_ids.tolist() == every[::stride].tolist()
+    assert len(strided.datasets["train"]) == len(full.datasets["train"])  # training keeps every sample
+    loader = strided.train_dataloader()
+    assert isinstance(loader.sampler, SceneBlockSampler)
+    scenes = strided.datasets["train"].scene_ids[list(loader.sampler)]
+    assert (np.diff(scenes) != 0).sum() == 1  # one scene per block: each scene's samples come together
+    with pytest.raises(DataConfigError, match="data.val_sample_stride must be >= 1"):
+        LaserFlowDataModule.from_config(_mcap_config(logs, val_sample_stride=0))
+    with pytest.raises(DataConfigError, match="data.shuffle_block_scenes must be >= 0"):
+        LaserFlowDataModule.from_config(_mcap_config(logs, shuffle_block_scenes=-1))

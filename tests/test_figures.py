@@ -143,7 +143,7 @@ def calibration_results() -> dict[str, torch.Tensor]:
     noise = -torch.sign(uniform) * torch.log1p(-2 * uniform.abs()) * pred["scale"]  # Laplace(0, scale) samples
     noise[:, 0] = 0.0
     target = {"boxes": pred["boxes"], "labels": pred["labels"], "trajectory": pred["trajectory"] + noise,
-              "valid": torch.ones(20, STEPS, dtype=torch.bool)}
+              "valid": torch.ones(20, STEPS, dtype=torch.bool), "yaw": pred["yaw"]}
     metric.update([pred], [target])
     return metric.compute()
 

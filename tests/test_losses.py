@@ -382,3 +382,53 @@ def test_laserflow_loss_validates_parameters():
         LaserFlowLoss(lambda_reg=-1.0)
     with pytest.raises(LossInputError, match="gamma"):
         LaserFlowLoss(gamma=-0.5)
+
+
+# ------------------------------------------------------------------------------ the CPU recipe's switches
+
+
+def test_focal_loss_foreground_normaliser_divides_the_same_sum_by_the_object_pixels():
+    generator = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 3, 4, 5, generator=generator)
+    target = torch.randint(0, 3, (2, 4, 5), generator=generator)
+    target[0] = 0  # the first image is all background
+    valid = torch.rand(2, 4, 5, generator=generator) > 0.3
+    per_pixel_mean = focal_loss(logits, target, valid, gamma=2.0)
+    foreground = focal_loss(logits, target, valid, gamma=2.0, normalizer="foreground")
+    assert foreground.item() == pytest.approx(per_pixel_mean.item() * int(valid.sum()) / int((valid & (target > 0)).sum()))
+    # an image without objects: the sum over its pixels, divided by 1
+    only_background = focal_loss(logits[:1], target[:1], valid[:1], normalizer="foreground")
+    p = torch.softmax(logits[:1], 1)[:, 0][valid[:1]]
+    assert only_background.item() == pytest.approx((-(1 - p) ** 2 * torch.log(p)).sum().item(), rel=1e-5)
+    with pytest.raises(LossInputError, match="normalizer must be one of valid, foreground"):
+        focal_loss(logits, target, valid, normalizer="anchors")
+
+
+def test_capped_and_pixel_object_weights():
+    """Object 0 with 4 pixels and object 1 with 1: per object, capped (1 / max(n, cap)) and per pixel."""
+    pixels = [(0, 0, 1, 0), (0, 0, 2, 0), (0, 0, 3, 0), (0, 0, 4, 0), (0, 1, 5, 1)]
+    gt_scale = torch.full((NUM_STEPS,), 0.05)
+    batch, out = _make_case(TRACKS, pixels)
+    _shift_along_track(out, batch, (0, 1, 5, 1), 1, 0.5, 0.0)  # only object 1 errs
+    single_error = trajectory_loss(out, batch, batch.cls, gt_scale, object_weight="pixel")[1]
+    per_object, _ = trajectory_loss(out, batch, batch.cls, gt_scale)  # (0 + e) / 2 objects
+    per_pixel, _ = trajectory_loss(out, batch, batch.cls, gt_scale, object_weight="pixel")  # e / 5 pixels
+    capped, _ = trajectory_loss(out, batch, batch.cls, gt_scale, object_weight="capped", object_weight_cap=2)
+    e = per_object.item() * 2
+    assert per_pixel.item() == pytest.approx(e / 5, rel=1e-5)
+    # cap 2: object 0 weighs 4 * 1/4 = 1, object 1 weighs 1 * 1/2 = 0.5
+    assert capped.item() == pytest.approx(0.5 * e / 1.5, rel=1e-5)
+    assert torch.isfinite(single_error).all()
+    with pytest.raises(LossInputError, match="object_weight must be one of object, capped, pixel"):
+        trajectory_loss(out, batch, batch.cls, gt_scale, object_weight="points")
+
+
+def test_laserflow_loss_recipe_configs_and_their_errors():
+    from lfplatform.losses import LaserFlowLoss
+
+    with pytest.raises(LossInputError, match="model.loss.cls_normalizer must be one of valid, foreground"):
+        LaserFlowLoss(cls_normalizer="all")
+    with pytest.raises(LossInputError, match="model.loss.object_weight_cap must be >= 1"):
+        LaserFlowLoss(object_weight="capped", object_weight_cap=0)
+    recipe = LaserFlowLoss(lambda_reg=1.0, cls_normalizer="foreground", object_weight="capped")
+    assert "cls_normalizer=foreground" in repr(recipe)

@@ -42,15 +42,19 @@ def shapely_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def reference_ap(frames, class_label: int, threshold: float) -> float:
-    """Shapely IoU, greedy matching by descending score, VOC all-point AP."""
+def reference_ap(frames, class_label: int, threshold: float, min_points: int | None = None) -> float:
+    """Shapely IoU, greedy matching by descending score, VOC all-point AP; with ``min_points``, ground truths
+    with fewer points are matched but ignored (a detection on one is dropped, they are not counted)."""
     records, num_gt = [], 0
     for pred, target in frames:
         pb, ps, pl = pred["boxes"].numpy(), pred["scores"].numpy(), pred["labels"].numpy()
         gb, gl = target["boxes"].numpy(), target["labels"].numpy()
         pb, ps = pb[pl == class_label], ps[pl == class_label]
         gb = gb[gl == class_label]
-        num_gt += len(gb)
+        ignored = np.zeros(len(gb), bool)
+        if min_points is not None:
+            ignored = target["num_points"].numpy()[gl == class_label] < min_points
+        num_gt += int((~ignored).sum())
         iou = shapely_iou(pb, gb) if len(pb) and len(gb) else np.zeros((len(pb), len(gb)))
         taken = np.zeros(len(gb), bool)
         for i in np.argsort(-ps, kind="stable"):
@@ -60,7 +64,8 @@ def reference_ap(frames, class_label: int, threshold: float) -> float:
                     best, best_iou = j, iou[i, j]
             if best >= 0:
                 taken[best] = True
-            records.append((ps[i], best >= 0))
+            if best < 0 or not ignored[best]:
+                records.append((ps[i], best >= 0))
     if num_gt == 0:
         return float("nan")
     records.sort(key=lambda r: -r[0])
@@ -134,6 +139,19 @@ def test_matches_shapely_reference_single_class(seed):
     expected = reference_ap([(p, t) for p, t in frames], 1, 0.5)
     assert result["vehicle"].item() == pytest.approx(expected, abs=1e-9)
     assert 0.0 < expected < 1.0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_difficulty_level_matches_reference_with_ignored_ground_truth(seed):
+    frames = random_frames(seed + 10, num_frames=10)
+    rng = np.random.default_rng(seed)
+    for _, target in frames:
+        target["num_points"] = torch.tensor(rng.integers(1, 12, target["boxes"].shape[0]), dtype=torch.int64)
+    level_1 = run_metric(BEVAveragePrecision(iou_threshold=0.5, min_points=6), frames)["vehicle"].item()
+    level_2 = run_metric(BEVAveragePrecision(iou_threshold=0.5, min_points=1), frames)["vehicle"].item()
+    assert level_1 == pytest.approx(reference_ap(frames, 1, 0.5, min_points=6), abs=1e-9)
+    assert level_2 == pytest.approx(reference_ap(frames, 1, 0.5), abs=1e-9)
+    assert level_1 != pytest.approx(level_2)
 
 
 def test_matches_shapely_reference_multiclass_default_thresholds():

@@ -46,8 +46,10 @@ def laplace_frames(scale_factor: float, seed: int = 0, invalid_last_step: bool =
         preds.append({"boxes": boxes, "scores": torch.rand(PER_FRAME, generator=generator),
                       "labels": torch.ones(PER_FRAME, dtype=torch.int64), "trajectory": pred_trajectory,
                       "yaw": yaw, "scale": true_scale * scale_factor})
+        # The ground-truth box is the predicted one translated by the Laplace sample (same yaw, same size), so
+        # every corner has the centre's error and corners and centres give the same calibration.
         targets.append({"boxes": boxes, "labels": torch.ones(PER_FRAME, dtype=torch.int64),
-                        "trajectory": gt_trajectory, "valid": valid})
+                        "trajectory": gt_trajectory, "valid": valid, "yaw": yaw})
     return preds, targets
 
 
@@ -66,7 +68,7 @@ def test_samples_from_predicted_laplace_lie_on_diagonal():
     result = metric.compute()
     samples = FRAMES * PER_FRAME
     assert result["expected"].shape == (10,) and result["observed"].shape == (2, STEPS, 10)
-    assert result["num_samples"].tolist() == [samples] * STEPS
+    assert result["num_samples"].tolist() == [4 * samples] * STEPS  # four corners per box
     assert torch.allclose(result["expected"], torch.linspace(0.05, 0.95, 10, dtype=torch.float64))
     # Step 0 has zero error: every CDF value is exactly 0.5.
     assert result["observed"][:, 0].tolist() == [[0.0] * 5 + [1.0] * 5] * 2
@@ -106,7 +108,7 @@ def test_invalid_steps_and_unmatched_detections_are_excluded():
     metric = TrajectoryCalibration(time_steps=STEPS)
     metric.update(preds, targets)
     result = metric.compute()
-    matched = (FRAMES - 1) * PER_FRAME
+    matched = 4 * (FRAMES - 1) * PER_FRAME  # four corners per box
     assert result["num_samples"].tolist() == [matched] * (STEPS - 1) + [matched // 2]
 
 
@@ -122,3 +124,45 @@ def test_no_samples_gives_nan_and_bad_shapes_error():
         metric.update([{**preds[0], "scale": -preds[0]["scale"]}], targets[:1])
     with pytest.raises(MetricInputError, match="lacks 'yaw'"):
         metric.update([{k: v for k, v in preds[0].items() if k != "yaw"}], targets[:1])
+
+
+def test_corners_and_centres_agree_for_translated_boxes():
+    preds, targets = laplace_frames(1.0, seed=3)
+    corners, centres = TrajectoryCalibration(time_steps=STEPS), TrajectoryCalibration(time_steps=STEPS, points="centres")
+    corners.update(preds, targets)
+    centres.update(preds, targets)
+    a, b = corners.compute(), centres.compute()
+    assert torch.allclose(a["observed"], b["observed"], atol=1e-6, equal_nan=True)
+    assert a["num_samples"].tolist() == [4 * n for n in b["num_samples"].tolist()]
+
+
+def test_corner_calibration_pairs_corners_modulo_a_half_turn():
+    """A ground truth that is the predicted box turned by 180 deg is the same box: zero corner error, CDF 0.5."""
+    preds, targets = laplace_frames(1.0, seed=4)
+    for pred, target in zip(preds, targets):
+        target["trajectory"] = pred["trajectory"].clone()
+        target["yaw"] = pred["yaw"] + math.pi
+    metric = TrajectoryCalibration(time_steps=STEPS, num_bins=10)
+    metric.update(preds, targets)
+    observed = metric.compute()["observed"]
+    assert observed.tolist() == [[[0.0] * 5 + [1.0] * 5] * STEPS] * 2
+
+
+def test_corner_errors_from_a_wrong_size_are_seen_only_by_corners():
+    """A box 1 m too long moves the front and back corners along-track; the centre does not see it."""
+    preds, targets = laplace_frames(1.0, seed=5)
+    for pred, target in zip(preds, targets):
+        target["trajectory"] = pred["trajectory"].clone()
+        target["boxes"] = target["boxes"].clone()
+        target["boxes"][:, 2] += 1.0
+    corners, centres = TrajectoryCalibration(time_steps=STEPS, num_bins=10), TrajectoryCalibration(
+        time_steps=STEPS, num_bins=10, points="centres")
+    corners.update(preds, targets)
+    centres.update(preds, targets)
+    assert centres.compute()["miscalibration/along/t1"].item() == pytest.approx(0.25)  # all CDF values exactly 0.5
+    along = corners.compute()["observed"][0, 1]
+    # half the corners err by +0.5 m, half by -0.5 m, with b = 3 m at step 1: CDF 0.5 -/+ 0.5 (1 - exp(-1/6))
+    low = 0.5 - 0.5 * (1 - math.exp(-0.5 / 3.0))
+    expected = torch.tensor([(0.5 if level >= low else 0.0) + (0.5 if level >= 1 - low else 0.0)
+                             for level in (torch.arange(10) + 0.5).div(10).tolist()], dtype=torch.float64)
+    assert torch.allclose(along, expected)

@@ -111,9 +111,14 @@ def test_frames_split_over_updates_and_missing_classes():
             [{k: v[index : index + 1] for k, v in target.items()}],
         )
     a, b = single.compute(), split.compute()
-    assert set(a) == {
-        f"{c}/{k}" for c in ("vehicle", "pedestrian") for k in ("l2@0.0s", "l2@1.0s", "l2@3.0s", "recall", "score_threshold")
-    }
+    per_time = ["l2@{}s", "l2@{}s/zero_motion"] + [
+        f"{kind}@{{}}s/{subset}{suffix}" for subset in ("moving", "static")
+        for kind, suffix in (("l2", ""), ("l2", "_zero_motion"), ("displacement", "_pred"), ("displacement", "_true"))
+    ]  # fmt: skip
+    per_time = [p.replace("l2@{}s/moving_zero_motion", "l2@{}s/zero_motion_moving")
+                .replace("l2@{}s/static_zero_motion", "l2@{}s/zero_motion_static") for p in per_time]
+    keys = [p.format(t) for p in per_time for t in (0.0, 1.0, 3.0)] + ["recall", "score_threshold"]
+    assert set(a) == {f"{c}/{k}" for c in ("vehicle", "pedestrian") for k in keys}
     for key in a:
         assert torch.allclose(a[key], b[key], equal_nan=True), key
     assert math.isnan(a["pedestrian/recall"].item()) and math.isnan(a["pedestrian/l2@1.0s"].item())
@@ -151,3 +156,38 @@ def test_bad_times_and_shapes():
         metric.update([pred], [{**target, "valid": target["valid"][:, :3]}])
     with pytest.raises(MetricInputError, match="lacks 'trajectory'"):
         metric.update([{k: v for k, v in pred.items() if k != "trajectory"}], [target])
+
+
+def test_moving_and_static_subsets_and_zero_motion_reference():
+    """GT 0 and 2 are parked, the others drive at 2 m/s; one operating point, split by the ground truth's motion."""
+    pred, target = constructed_case()
+    for row in (0, 2):
+        target["trajectory"][row] = target["trajectory"][row, :1].expand(STEPS, 2)
+        pred["trajectory"][row] = target["trajectory"][row] + torch.tensor([0.0, 0.3])
+    metric = ForecastL2AtRecall(recall=0.8)  # 4 of 5: all four true positives
+    metric.update([pred], [target])
+    r = metric.compute()
+    assert r["vehicle/l2@3.0s/static"].item() == pytest.approx(0.3, abs=1e-5)
+    assert r["vehicle/l2@3.0s/moving"].item() == pytest.approx((0.2 + 0.4) / 2 * 6, abs=1e-5)
+    assert r["vehicle/l2@3.0s"].item() == pytest.approx((0.3 + 0.3 + 1.2 + 2.4) / 4, abs=1e-5)
+    # zero motion: the t = 0 prediction held still; a mover's GT is 6 m away at 3 s, a parked one's 0.3 m
+    assert r["vehicle/l2@3.0s/zero_motion_moving"].item() == pytest.approx(6.0, abs=1e-5)
+    assert r["vehicle/l2@3.0s/zero_motion_static"].item() == pytest.approx(0.3, abs=1e-5)
+    assert r["vehicle/displacement@3.0s/moving_true"].item() == pytest.approx(6.0, abs=1e-5)
+    assert r["vehicle/displacement@3.0s/static_true"].item() == pytest.approx(0.0, abs=1e-6)
+    moving_pred = [math.hypot(6.0, (i + 1) * 0.1 * 6) for i in (1, 3)]
+    assert r["vehicle/displacement@3.0s/moving_pred"].item() == pytest.approx(sum(moving_pred) / 2, abs=1e-5)
+    assert r["vehicle/displacement@3.0s/static_pred"].item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_difficulty_level_ignores_sparse_ground_truth():
+    """With min_points, a GT below it is neither found nor missed, and a detection on it is no false positive."""
+    pred, target = constructed_case()
+    target["num_points"] = torch.tensor([50, 3, 50, 50, 2])  # GT 1 (detected, score 0.8) and GT 4 (missed) sparse
+    level_1 = ForecastL2AtRecall(recall=1.0, min_points=6)
+    level_1.update([pred], [target])
+    r = level_1.compute()
+    assert r["vehicle/recall"].item() == pytest.approx(1.0)  # 3 of the 3 LEVEL_1 objects
+    assert r["vehicle/l2@3.0s"].item() == pytest.approx((0.1 + 0.3 + 0.4) / 3 * 6, abs=1e-5)
+    with pytest.raises(MetricInputError, match="num_points"):
+        ForecastL2AtRecall(min_points=6).update([pred], [{k: v for k, v in target.items() if k != "num_points"}])

@@ -41,14 +41,17 @@ def _compose(overrides: list[str]):
         return compose(config_name="lfplatform", overrides=normalised)
 
 
-@pytest.mark.parametrize("name", ["simbench", "simbench-full"])
-def test_shipped_study_rows_compose_into_the_paper_ablations(name):
+@pytest.mark.parametrize("name, data_seed, loss", [("simbench", 2027, "foreground"), ("simbench-v1", 2026, "valid"),
+                                                    ("simbench-full", 2026, "valid")])
+def test_shipped_study_rows_compose_into_the_paper_ablations(name, data_seed, loss):
     study = load_study(name)
     assert {row.label for row in study.rows.values() if row.trained} == PAPER_ROWS
-    assert len(study.seeds) >= 2
+    assert len(study.seeds) >= (3 if name == "simbench" else 2)
     configs = {key: _compose([*study.common, *row.overrides]) for key, row in study.rows.items()}
     proposed = configs["proposed"]
-    assert proposed.data.source.name == "simulator" and proposed.data.source.seed == 2026
+    assert proposed.data.source.name == "simulator" and proposed.data.source.seed == data_seed
+    # the current study trains with the CPU recipe, the first one and the paper-size one with the paper's loss
+    assert proposed.model.loss.cls_normalizer == loss
     assert (proposed.fusion.name, proposed.curriculum.name, proposed.head.name) == ("proposed", "uncertainty", "vehicle")
     assert proposed.fusion.ego_motion_frame == "local" and proposed.model.loss.uncertainty is True
     assert configs["early_fusion"].fusion.name == "early"
@@ -67,14 +70,23 @@ def test_shipped_study_rows_compose_into_the_paper_ablations(name):
         assert len(differing) <= 1, (key, differing)
 
 
-def test_simbench_splits_are_disjoint_scenes_with_a_fixed_seed():
+@pytest.mark.parametrize("data, sensor, sweeps", [("simbench", "hdl64e384", 160), ("simbench-v1", "small256", 50)])
+def test_simbench_splits_are_disjoint_scenes_with_a_fixed_seed(data, sensor, sweeps):
     from lfplatform.sources.simulator import scene_seed
 
-    cfg = _compose(["data=simbench"])
+    cfg = _compose([f"data={data}"])
     counts = cfg.data.source.num_scenes
     seeds = [scene_seed(cfg.data.source.seed, split, i) for split in ("train", "val", "test") for i in range(counts[split])]
     assert len(set(seeds)) == len(seeds) == counts.train + counts.val + counts.test
-    assert cfg.data.sensor == "small256"
+    assert cfg.data.sensor == sensor and cfg.data.source.sim.num_sweeps == sweeps
+
+
+def test_simbench_scenes_give_the_full_horizon_to_most_samples():
+    """The benchmark's design rule: >= 80 % of samples have the 3 s target (5 input sweeps, 30 future sweeps)."""
+    cfg = _compose(["data=simbench"])
+    sweeps, history = cfg.data.source.sim.num_sweeps, cfg.data.num_sweeps - 1
+    horizon = round(cfg.data.future_steps * cfg.data.future_interval * 10)  # 10 Hz sensor
+    assert (sweeps - history - horizon) / (sweeps - history) >= 0.8
 
 
 def _write(tmp_path: Path, text: str) -> Path:
@@ -93,7 +105,7 @@ def _write(tmp_path: Path, text: str) -> Path:
         ("rows: {a: {}}\nsteps: 3\n", "unknown keys ['steps']"),
         ("rows: {'a/b': {}}\n", "must be letters, digits"),
         ("seeds: [0, 0]\nrows: {a: {}}\n", "distinct integers"),
-        ("rows: {a: {}, b: {}}\norderings: [{better: a, worse: b, metric: vehicle/l2@3s}]\n", "is not AP/<class> or"),
+        ("rows: {a: {}, b: {}}\norderings: [{better: a, worse: b, metric: vehicle/l2@3s}]\n", "is not [LEVEL/]AP/<class> or"),
         ("rows: {a: {}, z: {evaluate: [a]}}\n", "evaluate names one trained row"),
         ("rows: {a: {}}\ntables: [{title: T, rows: [{a: A, b: B}]}]\n", "a table row is a row key or"),
     ],
@@ -104,7 +116,7 @@ def test_bad_study_files_name_the_problem(tmp_path, text, message):
 
 
 def test_unknown_study_lists_the_shipped_ones():
-    with pytest.raises(StudyDefinitionError, match="available: simbench, simbench-full"):
+    with pytest.raises(StudyDefinitionError, match="available: simbench, simbench-full, simbench-v1"):
         load_study("nope")
 
 

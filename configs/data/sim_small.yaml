@@ -10,6 +10,9 @@ batch_size: 4
 num_workers: 2
 cache_scenes: 24         # decoded scenes kept per worker (all of train: no re-decoding)
 cache_sweeps: 64         # per-sweep range images kept per worker (un-augmented samples)
+shuffle_block_scenes: 0  # > 0: training shuffles within blocks of this many scenes (keeps the scene cache warm)
+val_sample_stride: 1     # validation keeps every n-th sample of each scene (a cheaper learning curve)
+test_sample_stride: 1    # the same for the test split
 augment: {enabled: false, translation_std: [1.0, 1.0, 0.2], rotation_deg: 180.0, scale_range: [0.95, 1.05]}
 source:
   name: simulator

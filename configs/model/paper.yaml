@@ -1,6 +1,8 @@
 # Paper-size network (Fig. 3: 64 kernels in the backbone) and LaserNet's optimiser set-up.
+# The paper's objective too (model/loss=paper); model/loss=cpu gives the CPU recipe's.
 defaults:
   - small
+  - override loss: paper
   - _self_
 backbone:
   channels: 64

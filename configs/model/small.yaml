@@ -1,4 +1,8 @@
 # CPU-sized network: trains on the simulated `small` sensor within minutes on 2 cores.
+# The objective is the group model/loss: cpu (the CPU recipe, default) or paper (the paper's normalisation).
+defaults:
+  - loss: cpu
+  - _self_
 backbone:
   channels: 32
   num_stages: 3
@@ -13,10 +17,6 @@ scheduler:
   min_lr_ratio: 0.05   # cosine: final lr / lr
   gamma: 0.99          # exponential: lr factor per decay_every steps
   decay_every: 100
-loss:
-  lambda_reg: 4.0
-  gamma: 2.0
-  uncertainty: true    # false: the paper's "No Uncertainty" row (mean only, L1 on the corners)
 postprocess:
   score_threshold: 0.1
   bandwidth: 1.0

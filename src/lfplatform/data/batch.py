@@ -25,6 +25,8 @@ class Batch:
         box_class: (B, K) int64 global class id, 0 for padding.
         frame_id: B strings naming scene and sweep.
         channel_names: names of the C input channels.
+        box_points: (B, K) int64 LiDAR points on each object in the current sweep (the difficulty levels of
+            evaluation: LEVEL_1 > 5, LEVEL_2 >= 1), 0 for padding; None when the batch's maker does not know them.
     """
 
     images: torch.Tensor
@@ -38,6 +40,7 @@ class Batch:
     box_class: torch.Tensor
     frame_id: list[str] = field(default_factory=list)
     channel_names: tuple[str, ...] = ("range", "intensity", "valid")
+    box_points: torch.Tensor | None = None
 
     @property
     def batch_size(self) -> int:

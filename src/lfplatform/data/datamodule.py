@@ -26,6 +26,7 @@ from torch.utils.data import DataLoader, Dataset
 from lfplatform.data.augment import AugmentConfig
 from lfplatform.data.batch import Batch
 from lfplatform.data.mcap_io import McapFormatError, read_scene
+from lfplatform.data.sampling import SceneBlockSampler
 from lfplatform.data.samples import SampleBuilder
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import Scene
@@ -119,6 +120,7 @@ class SceneSampleDataset(Dataset):
         augment: random augmentation per sample (training), or None.
         skip_failures: leave out samples whose scene fails to load instead of raising (training).
         cache_scenes: decoded scenes kept per process.
+        sample_stride: keep every n-th sample of each scene (1: all); a cheaper validation over every scene.
     """
 
     def __init__(
@@ -131,7 +133,10 @@ class SceneSampleDataset(Dataset):
         augment: AugmentConfig | None = None,
         skip_failures: bool = False,
         cache_scenes: int = 4,
+        sample_stride: int = 1,
     ) -> None:
+        if int(sample_stride) < 1:
+            raise DataConfigError(f"sample stride must be >= 1 (1: every sample), got {sample_stride}")
         self.paths = [Path(p) for p in paths]
         self.load = load
         self.builder = builder
@@ -158,6 +163,7 @@ class SceneSampleDataset(Dataset):
                     raise
                 self._record_failure(scene_id, exc)
                 continue
+            indices = indices[:: int(sample_stride)]
             scene_ids.append(np.full(len(indices), scene_id))
             sweep_ids.append(indices)
         self.scene_ids = np.concatenate(scene_ids).astype(np.int64) if scene_ids else np.zeros(0, np.int64)
@@ -297,6 +303,9 @@ class LaserFlowDataModule(L.LightningDataModule):
         augment: AugmentConfig | None = None,
         cache_scenes: int = 8,
         cache_sweeps: int = 64,
+        shuffle_block_scenes: int = 0,
+        val_sample_stride: int = 1,
+        test_sample_stride: int = 1,
     ) -> None:
         super().__init__()
         if batch_size < 1 or num_workers < 0:
@@ -311,6 +320,13 @@ class LaserFlowDataModule(L.LightningDataModule):
         self.batch_size = int(batch_size)
         self.num_workers = int(num_workers)
         self.cache_scenes = int(cache_scenes)
+        if shuffle_block_scenes < 0:
+            raise DataConfigError(f"data.shuffle_block_scenes must be >= 0 (0: uniform shuffle), got {shuffle_block_scenes}")
+        self.shuffle_block_scenes = int(shuffle_block_scenes)
+        for name, stride in (("val_sample_stride", val_sample_stride), ("test_sample_stride", test_sample_stride)):
+            if stride < 1:
+                raise DataConfigError(f"data.{name} must be >= 1 (1: every sample), got {stride}")
+        self.sample_strides = {"val": int(val_sample_stride), "test": int(test_sample_stride)}
         self.builder_options = dict(
             num_sweeps=num_sweeps, future_steps=future_steps, future_interval=future_interval,
             map_channels=map_channels, min_points=min_points, cache_sweeps=cache_sweeps,
@@ -323,13 +339,15 @@ class LaserFlowDataModule(L.LightningDataModule):
     @classmethod
     def from_config(cls, data_cfg: Mapping[str, Any]) -> "LaserFlowDataModule":
         """Build from a data config (configs/data/*.yaml): sensor, num_sweeps, future_steps, future_interval,
-        map_channels, min_points, batch_size, num_workers, augment, source, and optionally cache_scenes and
-        cache_sweeps. ``root`` and ``version`` may stand at the top of a data config as the user-facing spelling
+        map_channels, min_points, batch_size, num_workers, augment, source, and optionally cache_scenes,
+        cache_sweeps, shuffle_block_scenes (> 0: training shuffles within blocks of that many scenes, see
+        :class:`~lfplatform.data.sampling.SceneBlockSampler`), val_sample_stride and test_sample_stride (those
+        splits keep every n-th sample of each scene). ``root`` and ``version`` may stand at the top of a data config as the user-facing spelling
         of where the data lives (``data.root=...``); the config interpolates them into ``source``."""
         cfg = {k: v for k, v in data_cfg.items() if k not in ("root", "version")}
         required = {"sensor", "source"}
         optional = {"num_sweeps", "future_steps", "future_interval", "map_channels", "min_points", "batch_size",
-                    "num_workers", "augment", "cache_scenes", "cache_sweeps"}
+                    "num_workers", "augment", "cache_scenes", "cache_sweeps", "shuffle_block_scenes", "val_sample_stride", "test_sample_stride"}
         missing, unknown = required - set(cfg), set(cfg) - required - optional
         if missing or unknown:
             raise DataConfigError(
@@ -389,6 +407,7 @@ class LaserFlowDataModule(L.LightningDataModule):
                 augment=self.augment if train else None,
                 skip_failures=train,
                 cache_scenes=self.cache_scenes,
+                sample_stride=self.sample_strides.get(split, 1),
             )
         return self.datasets[split]
 
@@ -435,10 +454,14 @@ class LaserFlowDataModule(L.LightningDataModule):
             self._dataset(split)
 
     def _loader(self, dataset: SceneSampleDataset, shuffle: bool) -> DataLoader:
+        sampler = None
+        if shuffle and self.shuffle_block_scenes > 0:
+            sampler, shuffle = SceneBlockSampler(dataset.scene_ids, self.shuffle_block_scenes), False
         return DataLoader(
             dataset,
             batch_size=self.batch_size,
             shuffle=shuffle,
+            sampler=sampler,
             num_workers=self.num_workers,
             collate_fn=SampleCollator(dataset.builder),
             pin_memory=torch.cuda.is_available(),

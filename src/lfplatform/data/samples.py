@@ -215,7 +215,7 @@ class SampleBuilder:
         images (S, C, H, W) float32, xyz (S, H, W, 3) float32, valid (S, H, W) bool, point_index (S, H, W)
         int64, sweep_to_current (S, 4, 4) float32, cls (H, W) int64, obj_index (H, W) int64,
         boxes (K, T+1, 5) float32 x, y, l, w, yaw, box_valid (K, T+1) bool, box_class (K,) int64,
-        track_id (K,) int64, frame_id str.
+        box_points (K,) int64 points on the object in the current sweep, track_id (K,) int64, frame_id str.
 
         Args:
             augmentation: a similarity applied to every sweep, pose and label of the sample
@@ -246,6 +246,7 @@ class SampleBuilder:
         if scene.labels is None or (scene.labels[index] is None and not self.labels_required):
             track_id = np.zeros(0, dtype=np.int64)
             box_class = np.zeros(0, dtype=np.int64)
+            box_points = np.zeros(0, dtype=np.int64)
             boxes = np.zeros((0, self.time_steps, 5), dtype=np.float32)
             box_valid = np.zeros((0, self.time_steps), dtype=bool)
             cls = torch.zeros(height, width, dtype=torch.int64)
@@ -255,6 +256,7 @@ class SampleBuilder:
             selected = current.num_points >= self.min_points
             track_id = current.track_id[selected].astype(np.int64)
             box_class = current.class_id[selected].astype(np.int64)
+            box_points = current.num_points[selected].astype(np.int64)
             if len(np.unique(track_id)) != len(track_id):
                 raise SampleError(f"scene '{scene.name}' sweep {index}: track ids must be unique within a sweep")
             boxes = np.zeros((len(track_id), self.time_steps, 5), dtype=np.float32)
@@ -289,6 +291,7 @@ class SampleBuilder:
             "boxes": torch.from_numpy(boxes),
             "box_valid": torch.from_numpy(box_valid),
             "box_class": torch.from_numpy(box_class),
+            "box_points": torch.from_numpy(box_points),
             "track_id": torch.from_numpy(track_id),
             "frame_id": f"{scene.name}:{index}",
         }
@@ -302,11 +305,13 @@ class SampleBuilder:
         boxes = torch.zeros(batch_size, max_objects, self.time_steps, 5, dtype=torch.float32)
         box_valid = torch.zeros(batch_size, max_objects, self.time_steps, dtype=torch.bool)
         box_class = torch.zeros(batch_size, max_objects, dtype=torch.int64)
+        box_points = torch.zeros(batch_size, max_objects, dtype=torch.int64)
         for b, sample in enumerate(samples):
             k = int(sample["box_class"].shape[0])
             boxes[b, :k] = sample["boxes"]
             box_valid[b, :k] = sample["box_valid"]
             box_class[b, :k] = sample["box_class"]
+            box_points[b, :k] = sample["box_points"]
         return Batch(
             images=torch.stack([s["images"] for s in samples]),
             xyz=torch.stack([s["xyz"] for s in samples]),
@@ -319,5 +324,6 @@ class SampleBuilder:
             box_class=box_class,
             frame_id=[s["frame_id"] for s in samples],
             channel_names=self.channel_names,
+            box_points=box_points,
         )
 

@@ -96,7 +96,8 @@ class SensorSpec:
     def preset(cls, name: str) -> "SensorSpec":
         """One of :data:`SENSOR_PRESETS`: ``hdl64e`` (64 x 2048, ATG4D-like), ``hdl32e`` (32 x 1024,
         nuScenes-like, 20 Hz) ``small`` (the HDL-32E beams at 512 columns, for CPU training) or ``small256`` (the same at 256 columns:
-        the CPU reproduction study, ``data=simbench``)."""
+        the first CPU reproduction study, ``data=simbench-v1``) or ``hdl64e384`` (the HDL-64E beams at 384 columns,
+        10 Hz, 70 m: the CPU benchmark ``data=simbench``, where the median LEVEL_1 vehicle has about 35 points)."""
         if name not in SENSOR_PRESETS:
             raise ValueError(f"unknown sensor preset '{name}'; available: {', '.join(sorted(SENSOR_PRESETS))}")
         return SENSOR_PRESETS[name]
@@ -107,4 +108,5 @@ SENSOR_PRESETS: dict[str, SensorSpec] = {
     "hdl32e": SensorSpec("hdl32e", _HDL32E, 1024, rotation_hz=20.0, max_range=100.0),
     "small": SensorSpec("small", _HDL32E, 512, rotation_hz=10.0, max_range=70.0),
     "small256": SensorSpec("small256", _HDL32E, 256, rotation_hz=10.0, max_range=70.0),
+    "hdl64e384": SensorSpec("hdl64e384", _HDL64E, 384, rotation_hz=10.0, max_range=70.0),
 }

@@ -5,6 +5,10 @@
 The paper normalises by H W, the whole range image. We only have targets at pixels that hold a LiDAR point
 (empty pixels have no class), so the sum runs over valid pixels and is normalised by their count; with a
 dense image this is the paper's formula, and a sparse one is not down-weighted by its empty pixels.
+
+``normalizer="foreground"`` divides the same sum by the number of valid foreground pixels instead (RetinaNet's
+normalisation by the anchors assigned to objects). With 1-2 % foreground pixels the paper's mean is about 50x
+smaller, and its gradient on the shared layers is dwarfed by lambda L_reg early in training (docs/results.md).
 """
 
 from __future__ import annotations
@@ -15,7 +19,12 @@ import torch.nn.functional as F
 from lfplatform.losses.laplace import LossInputError
 
 
-def focal_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, gamma: float = 2.0) -> torch.Tensor:
+NORMALIZERS = ("valid", "foreground")
+
+
+def focal_loss(
+    logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, gamma: float = 2.0, normalizer: str = "valid"
+) -> torch.Tensor:
     """Softmax focal loss over the valid pixels of a batch of range images.
 
     Args:
@@ -23,9 +32,11 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, 
         target: (B, H, W) int64 class index in [0, C) of each pixel (ignored where not valid).
         valid: (B, H, W) bool pixels that hold a point and so have a target.
         gamma: focusing parameter >= 0; gamma = 0 gives the cross-entropy.
+        normalizer: "valid" (the paper's mean over pixels) or "foreground" (sum over valid pixels divided by
+            the number of valid foreground pixels, at least 1).
 
     Returns:
-        Scalar: mean over valid pixels (0, still attached to ``logits``, when no pixel is valid).
+        Scalar: the normalised sum (0, still attached to ``logits``, when no pixel is valid).
 
     Raises:
         LossInputError: wrong shapes or dtypes, negative gamma, or a valid pixel's target outside [0, C).
@@ -45,6 +56,8 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, 
         raise LossInputError(f"focal_loss: valid must be a bool mask, got {valid.dtype}; use valid.bool()")
     if gamma < 0:
         raise LossInputError(f"focal_loss: gamma must be >= 0, got {gamma}")
+    if normalizer not in NORMALIZERS:
+        raise LossInputError(f"focal_loss: normalizer must be one of {', '.join(NORMALIZERS)}, got {normalizer!r}")
     target = torch.where(valid, target, torch.zeros_like(target))
     if target.numel() and (int(target.min()) < 0 or int(target.max()) >= num_classes):
         raise LossInputError(
@@ -55,5 +68,5 @@ def focal_loss(logits: torch.Tensor, target: torch.Tensor, valid: torch.Tensor, 
     # 1 - p computed as -expm1(log p): exact for p close to 1, where the focal factor matters most.
     focal_factor = torch.pow(-torch.expm1(log_p_target), gamma)
     per_pixel = -focal_factor * log_p_target
-    num_valid = valid.sum().clamp_min(1)
-    return torch.where(valid, per_pixel, torch.zeros_like(per_pixel)).sum() / num_valid
+    counted = valid & (target > 0) if normalizer == "foreground" else valid
+    return torch.where(valid, per_pixel, torch.zeros_like(per_pixel)).sum() / counted.sum().clamp_min(1)

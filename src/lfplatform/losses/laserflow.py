@@ -7,9 +7,9 @@ from torch import nn
 
 from lfplatform.curriculum.curricula import Curriculum
 from lfplatform.data.batch import Batch
-from lfplatform.losses.focal import focal_loss
+from lfplatform.losses.focal import NORMALIZERS, focal_loss
 from lfplatform.losses.laplace import LossInputError
-from lfplatform.losses.trajectory import trajectory_loss
+from lfplatform.losses.trajectory import OBJECT_WEIGHTS, trajectory_loss
 from lfplatform.model.outputs import HeadOutput
 
 
@@ -23,9 +23,24 @@ class LaserFlowLoss(nn.Module):
         lambda_reg: weight lambda of the regression loss (paper: 4).
         gamma: focal-loss focusing parameter (paper: 2).
         uncertainty: False trains means only (the "No Uncertainty" ablation: L1 on the rotated corners).
+        cls_normalizer: "valid" (the paper's mean over pixels) or "foreground" (RetinaNet's division by the
+            foreground pixel count); see :func:`lfplatform.losses.focal.focal_loss`.
+        object_weight, object_weight_cap: per-pixel regression weights, see
+            :func:`lfplatform.losses.trajectory.trajectory_loss` ("object" is the paper's per-object average).
+
+    The paper's values are ``configs/model/loss/paper.yaml`` (lambda 4, valid, object); the CPU recipe is
+    ``configs/model/loss/cpu.yaml``.
     """
 
-    def __init__(self, lambda_reg: float = 4.0, gamma: float = 2.0, uncertainty: bool = True) -> None:
+    def __init__(
+        self,
+        lambda_reg: float = 4.0,
+        gamma: float = 2.0,
+        uncertainty: bool = True,
+        cls_normalizer: str = "valid",
+        object_weight: str = "object",
+        object_weight_cap: int = 20,
+    ) -> None:
         super().__init__()
         if lambda_reg < 0:
             raise LossInputError(f"LaserFlowLoss: lambda_reg must be >= 0, got {lambda_reg}")
@@ -34,6 +49,14 @@ class LaserFlowLoss(nn.Module):
         self.lambda_reg = float(lambda_reg)
         self.gamma = float(gamma)
         self.uncertainty = bool(uncertainty)
+        if cls_normalizer not in NORMALIZERS:
+            raise LossInputError(f"model.loss.cls_normalizer must be one of {', '.join(NORMALIZERS)}, got {cls_normalizer!r}")
+        if object_weight not in OBJECT_WEIGHTS:
+            raise LossInputError(f"model.loss.object_weight must be one of {', '.join(OBJECT_WEIGHTS)}, got {object_weight!r}")
+        if int(object_weight_cap) < 1:
+            raise LossInputError(f"model.loss.object_weight_cap must be >= 1 point, got {object_weight_cap}")
+        self.cls_normalizer = cls_normalizer
+        self.object_weight, self.object_weight_cap = object_weight, int(object_weight_cap)
 
     def forward(
         self, out: HeadOutput, batch: Batch, cls_target: torch.Tensor, curriculum: Curriculum
@@ -50,7 +73,7 @@ class LaserFlowLoss(nn.Module):
             "total", "cls", "reg": scalars; "reg_t": (T+1,) unweighted regression loss per step.
         """
         device = out.logits.device
-        cls = focal_loss(out.logits, cls_target, batch.valid[:, 0], gamma=self.gamma)
+        cls = focal_loss(out.logits, cls_target, batch.valid[:, 0], gamma=self.gamma, normalizer=self.cls_normalizer)
         reg, reg_t = trajectory_loss(
             out,
             batch,
@@ -58,8 +81,13 @@ class LaserFlowLoss(nn.Module):
             gt_scale=curriculum.gt_scale(device),
             step_weights=curriculum.step_weights(device),
             uncertainty=self.uncertainty,
+            object_weight=self.object_weight,
+            object_weight_cap=self.object_weight_cap,
         )
         return {"total": cls + self.lambda_reg * reg, "cls": cls, "reg": reg, "reg_t": reg_t}
 
     def extra_repr(self) -> str:
-        return f"lambda_reg={self.lambda_reg}, gamma={self.gamma}, uncertainty={self.uncertainty}"
+        return (
+            f"lambda_reg={self.lambda_reg}, gamma={self.gamma}, uncertainty={self.uncertainty}, "
+            f"cls_normalizer={self.cls_normalizer}, object_weight={self.object_weight}, cap={self.object_weight_cap}"
+        )

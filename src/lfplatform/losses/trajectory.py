@@ -18,7 +18,11 @@ step t = 0..T where the ground truth exists:
 - Averaging. The divergence is averaged over the 8 dimensions (4 corners x 2) and over the (object, step)
   pairs where the GT box is valid. Each pixel of an object gets weight 1 / (number of the object's
   foreground pixels), so every object counts once, whatever its point count: near, densely sampled
-  objects do not drown far, sparse ones. This is the paper's 1 / (T N D) sum over objects.
+  objects do not drown far, sparse ones. This is the paper's 1 / (T N D) sum over objects
+  (``object_weight="object"``). Two alternatives, for recipes that should not spend the regression signal on
+  nearly empty objects: ``"capped"`` gives each pixel 1 / max(n, cap), so an object with n >= cap points
+  counts once and a sparser one n / cap times; ``"pixel"`` gives every foreground pixel weight 1 (dense objects
+  dominate). The loss is normalised by the total weight either way, so its scale does not change.
 """
 
 from __future__ import annotations
@@ -33,6 +37,8 @@ from lfplatform.geometry.boxes import box_corners, rotation_2d
 from lfplatform.geometry.projection import spherical_coordinates
 from lfplatform.losses.laplace import LossInputError, laplace_kl_from_log_scales
 from lfplatform.model.outputs import HeadOutput
+
+OBJECT_WEIGHTS = ("object", "capped", "pixel")
 
 
 def _check_inputs(out: HeadOutput, batch: Batch, cls_target: torch.Tensor, gt_scale: torch.Tensor | None,
@@ -71,6 +77,8 @@ def trajectory_loss(
     gt_scale: torch.Tensor | None = None,
     step_weights: torch.Tensor | None = None,
     uncertainty: bool = True,
+    object_weight: str = "object",
+    object_weight_cap: int = 20,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """L_reg over the foreground pixels of a batch.
 
@@ -85,6 +93,9 @@ def trajectory_loss(
         step_weights: (T+1,) per-step weights w_t (the curriculum's ``step_weights()``); None for all ones.
         uncertainty: True for the KL divergence; False for the "No Uncertainty" ablation, an L1 loss on the
             same rotated corners without scales.
+        object_weight: per-pixel weight: "object" (1 / n, n the object's foreground pixels: every object
+            once), "capped" (1 / max(n, object_weight_cap)) or "pixel" (1).
+        object_weight_cap: the cap of "capped", in points (>= 1).
 
     Returns:
         loss: scalar sum_{o,t} w_t v_ot l_ot / sum_{o,t} v_ot, l_ot the object's (pixel-averaged) loss at
@@ -96,6 +107,10 @@ def trajectory_loss(
         LossInputError: inconsistent shapes, a missing gt_scale, or an obj_index beyond batch.boxes.
     """
     num_steps = _check_inputs(out, batch, cls_target, gt_scale, step_weights)
+    if object_weight not in OBJECT_WEIGHTS:
+        raise LossInputError(f"trajectory_loss: object_weight must be one of {', '.join(OBJECT_WEIGHTS)}, got {object_weight!r}")
+    if int(object_weight_cap) < 1:
+        raise LossInputError(f"trajectory_loss: object_weight_cap must be >= 1 point, got {object_weight_cap}")
     if uncertainty and gt_scale is None:
         raise LossInputError("trajectory_loss: uncertainty=True needs gt_scale (T+1,); pass curriculum.gt_scale()")
     num_objects = batch.boxes.shape[1]
@@ -135,8 +150,14 @@ def trajectory_loss(
 
     flat_object = b_idx * num_objects + obj
     points_per_object = torch.bincount(flat_object, minlength=batch.boxes.shape[0] * num_objects)[flat_object]
-    weight = gt_valid.to(per_point_step) / points_per_object.to(per_point_step).unsqueeze(1)  # (P, T+1)
-    objects_per_step = weight.sum(dim=0)  # (T+1,) objects valid at each step
+    if object_weight == "object":
+        per_pixel = 1.0 / points_per_object.to(per_point_step)
+    elif object_weight == "capped":
+        per_pixel = 1.0 / points_per_object.to(per_point_step).clamp_min(float(object_weight_cap))
+    else:
+        per_pixel = torch.ones_like(points_per_object, dtype=per_point_step.dtype)
+    weight = gt_valid.to(per_point_step) * per_pixel.unsqueeze(1)  # (P, T+1)
+    objects_per_step = weight.sum(dim=0)  # (T+1,) weighted objects valid at each step
     loss_per_step = (weight * per_point_step).sum(dim=0)  # (T+1,) summed over objects
     per_step = loss_per_step / objects_per_step.clamp_min(1.0)
     if step_weights is None:

@@ -1,8 +1,11 @@
 """Calibration of the predicted Laplace trajectories (the paper's Fig. 4, following LaserNet-KL).
 
-For every matched detection and time step, the ground-truth centre error is rotated into the predicted track
-frame (x along the predicted yaw: along-track; y: cross-track) and passed through the predicted Laplace CDF per
-axis. A calibrated model makes those CDF values uniform on (0, 1), so the observed fraction of values <= p equals
+For every matched detection and time step, the ground-truth error of each of the four BEV box corners (the
+paper calibrates corners, the quantity the scales are trained on; ``points="centres"`` uses the centre instead)
+is rotated into the predicted track frame (x along the predicted yaw: along-track; y: cross-track) and passed
+through the predicted Laplace CDF per axis. Corners are paired as in the loss: the ground-truth yaw is taken
+modulo a half turn nearest to the predicted one, since a box is unchanged by a half turn but its corner order
+is not. A calibrated model makes those CDF values uniform on (0, 1), so the observed fraction of values <= p equals
 the expected confidence p. Over-confident scales (too small) pile the values up near 0 and 1.
 """
 
@@ -12,11 +15,14 @@ from typing import Any, Mapping, Sequence
 
 import torch
 
-from lfplatform.geometry.boxes import rotation_2d
+import math
+
+from lfplatform.geometry.boxes import box_corners, rotation_2d
 from lfplatform.metrics.matching import FrameMatchedMetric, MetricInputError, resolve_classes, resolve_per_class
 from lfplatform.metrics.roi import RegionOfInterest
 
 AXES: tuple[str, str] = ("along", "cross")
+POINTS = ("corners", "centres")
 
 
 def laplace_cdf(error: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -41,6 +47,33 @@ def track_frame_cdf(
     to_track = rotation_2d(-pred_yaw)  # (N, S, 2, 2)
     local_error = torch.einsum("nsij,nsj->nsi", to_track, gt_centres - pred_centres)
     return laplace_cdf(local_error, pred_scale).permute(0, 2, 1)
+
+
+def track_frame_corner_cdf(
+    pred_centres: torch.Tensor,
+    pred_yaw: torch.Tensor,
+    pred_dims: torch.Tensor,
+    pred_scale: torch.Tensor,
+    gt_centres: torch.Tensor,
+    gt_yaw: torch.Tensor,
+    gt_dims: torch.Tensor,
+) -> torch.Tensor:
+    """Laplace CDF of the ground-truth box corners in the predicted track frame.
+
+    Args:
+        pred_centres, gt_centres: (N, S, 2); pred_yaw, gt_yaw: (N, S) radians; pred_dims, gt_dims: (N, 2)
+            length and width (constant over time); pred_scale: (N, S, 2) Laplace scales along/cross-track.
+
+    Returns:
+        (N, 4, 2, S) CDF values per corner, axis 0 along-track, axis 1 cross-track.
+    """
+    steps = pred_centres.shape[1]
+    gt_yaw = gt_yaw + math.pi * torch.round((pred_yaw - gt_yaw) / math.pi)
+    pred_corners = box_corners(pred_centres, pred_dims.unsqueeze(1).expand(-1, steps, -1), pred_yaw)  # (N, S, 4, 2)
+    gt_corners = box_corners(gt_centres, gt_dims.unsqueeze(1).expand(-1, steps, -1), gt_yaw)
+    to_track = rotation_2d(-pred_yaw).unsqueeze(2)  # (N, S, 1, 2, 2)
+    local_error = torch.einsum("nskij,nskj->nski", to_track, gt_corners - pred_corners)  # (N, S, 4, 2)
+    return laplace_cdf(local_error, pred_scale.unsqueeze(2)).permute(0, 2, 3, 1)
 
 
 def observed_fractions(cdf: torch.Tensor, valid: torch.Tensor, levels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -78,8 +111,10 @@ class TrajectoryCalibration(FrameMatchedMetric):
         roi: RegionOfInterest (or preset / config dict) applied by BEV centre.
 
     ``update`` frames: preds add "trajectory" (N, S, 2), "yaw" (N, S), "scale" (N, S, 2) (Laplace b along/cross,
-    metres); targets add "trajectory" (M, S, 2) and "valid" (M, S). Every matched detection counts, whatever its
-    score; ground-truth steps marked invalid are skipped. Centres are compared (not corners).
+    metres); targets add "trajectory" (M, S, 2), "valid" (M, S) and, for corners, "yaw" (M, S); the box length and
+    width come from "boxes". Every matched detection counts, whatever its score; ground-truth steps marked
+    invalid are skipped. ``points``: "corners" (the paper's, default: four CDF values per box and axis) or
+    "centres".
 
     ``compute()`` returns "expected" (K,), "observed" (2, S, K) (axis 0 along-track), "num_samples" (S,),
     "miscalibration" the mean |observed - expected| over axes, steps and levels (steps without samples are
@@ -97,8 +132,14 @@ class TrajectoryCalibration(FrameMatchedMetric):
         iou_threshold: float = 0.5,
         classes: Sequence[str] | Mapping[str, int] = ("vehicle",),
         roi: RegionOfInterest | str | Mapping[str, Any] | None = None,
+        points: str = "corners",
         **kwargs: Any,
     ) -> None:
+        if points not in POINTS:
+            raise MetricInputError(f"points must be one of {', '.join(POINTS)}, got {points!r}")
+        self.points = points
+        self.target_keys = ("trajectory", "valid", "yaw") if points == "corners" else ("trajectory", "valid")
+        per_box = 4 if points == "corners" else 1
         if int(time_steps) < 1:
             raise MetricInputError(f"time_steps must be >= 1 (T+1 trajectory steps), got {time_steps}")
         if int(num_bins) < 1:
@@ -111,7 +152,7 @@ class TrajectoryCalibration(FrameMatchedMetric):
             class_ids,
             thresholds,
             roi,
-            {"cdf": ((2, self.time_steps), torch.float32), "valid": ((self.time_steps,), torch.int64)},
+            {"cdf": ((per_box, 2, self.time_steps), torch.float32), "valid": ((self.time_steps,), torch.int64)},
             **kwargs,
         )
 
@@ -124,6 +165,8 @@ class TrajectoryCalibration(FrameMatchedMetric):
             ("targets", "trajectory"): (target["trajectory"], (steps, 2)),
             ("targets", "valid"): (target["valid"], (steps,)),
         }
+        if self.points == "corners":
+            expected[("targets", "yaw")] = (target["yaw"], (steps,))
         for (side, key), (value, trailing) in expected.items():
             if tuple(value.shape[1:]) != trailing:
                 raise MetricInputError(
@@ -141,24 +184,33 @@ class TrajectoryCalibration(FrameMatchedMetric):
         matched: torch.Tensor,
     ) -> dict[str, torch.Tensor]:
         count = pred_class.shape[0]
+        per_box = 4 if self.points == "corners" else 1
         if target["trajectory"].shape[0] == 0:
             return {
-                "cdf": torch.zeros(count, 2, self.time_steps),
+                "cdf": torch.zeros(count, per_box, 2, self.time_steps),
                 "valid": torch.zeros(count, self.time_steps, dtype=torch.int64),
             }
         gt_row = matched.clamp_min(0)
-        cdf = track_frame_cdf(
-            pred["trajectory"].to(torch.float64),
-            pred["yaw"].to(torch.float64),
-            pred["scale"].to(torch.float64),
-            target["trajectory"][gt_row].to(torch.float64),
-        )
+        f64 = {name: value.to(torch.float64) for name, value in pred.items() if value.is_floating_point()}
+        if self.points == "corners":
+            cdf = track_frame_corner_cdf(
+                f64["trajectory"], f64["yaw"], f64["boxes"][:, 2:4], f64["scale"],
+                target["trajectory"][gt_row].to(torch.float64), target["yaw"][gt_row].to(torch.float64),
+                target["boxes"][gt_row, 2:4].to(torch.float64),
+            )  # fmt: skip
+        else:
+            cdf = track_frame_cdf(
+                f64["trajectory"], f64["yaw"], f64["scale"], target["trajectory"][gt_row].to(torch.float64)
+            ).unsqueeze(1)
         valid = target["valid"][gt_row].bool() & (matched >= 0).unsqueeze(1)
         return {"cdf": cdf.float(), "valid": valid.long()}
 
     def compute(self) -> dict[str, torch.Tensor]:
         states = self.deduplicated_states()
-        cdf, valid = states["det_cdf"], states["det_valid"].bool()
+        cdf, valid = states["det_cdf"], states["det_valid"].bool()  # (D, P, 2, S), (D, S)
+        per_box = cdf.shape[1]
+        cdf = cdf.reshape(-1, *cdf.shape[2:])  # every corner of every box a sample
+        valid = valid.repeat_interleave(per_box, dim=0)
         expected = (torch.arange(self.num_bins, dtype=torch.float64, device=cdf.device) + 0.5) / self.num_bins
         observed, count = observed_fractions(cdf.to(torch.float64), valid, expected)
         gap = (observed - expected).abs()

@@ -78,6 +78,14 @@ def l2_at_recall(
     return mean, recall, threshold
 
 
+def _masked_mean(values: torch.Tensor, use: torch.Tensor) -> torch.Tensor:
+    """(K,) float64 mean of (D, K) ``values`` over the rows where ``use`` (D, K) holds; NaN where none does."""
+    weights = use.to(torch.float64)
+    count = weights.sum(0)
+    total = (values.to(torch.float64) * weights).sum(0)
+    return torch.where(count > 0, total / count.clamp_min(1.0), torch.full_like(total, float("nan")))
+
+
 class ForecastL2AtRecall(FrameMatchedMetric):
     """Centre L2 error of matched detections at chosen horizons, at a fixed detection recall per class.
 
@@ -94,6 +102,14 @@ class ForecastL2AtRecall(FrameMatchedMetric):
     (M, T+1, 2) and "valid" (M, T+1) (ground truth observed at that step). ``compute()`` returns per class
     f"{cls}/l2@{t}s" (metres), f"{cls}/recall" (the recall actually reached; below the target when the detector
     never reaches it, in which case all detections are used) and f"{cls}/score_threshold".
+
+    At the same operating point it also splits the true positives by the motion of their ground truth: *moving*
+    when the ground-truth centre moves at least ``moving_threshold`` metres from t = 0 at some valid step up to the
+    last reported time, else *static*. Per class and time: f"{cls}/l2@{t}s/{subset}" for subset moving / static,
+    the zero-motion reference (the t = 0 box held still) f"{cls}/l2@{t}s/zero_motion[_moving|_static]" on the same
+    pairs, and the mean displacement from t = 0 of the prediction and of the ground truth,
+    f"{cls}/displacement@{t}s/{subset}_{pred|true}", which shows a forecast stuck at the median (zero for parked
+    cars, too short for moving ones).
     """
 
     higher_is_better = False
@@ -108,9 +124,13 @@ class ForecastL2AtRecall(FrameMatchedMetric):
         time_step: float = 0.5,
         classes: Sequence[str] | Mapping[str, int] = ("vehicle",),
         roi: RegionOfInterest | str | Mapping[str, Any] | None = None,
+        moving_threshold: float = 1.0,
         **kwargs: Any,
     ) -> None:
         class_ids = resolve_classes(classes)
+        if not float(moving_threshold) > 0:
+            raise MetricInputError(f"moving_threshold must be positive metres, got {moving_threshold}")
+        self.moving_threshold = float(moving_threshold)
         self.times = tuple(float(time) for time in times)
         self.time_step = float(time_step)
         self.time_index = time_indices(self.times, self.time_step)
@@ -127,6 +147,10 @@ class ForecastL2AtRecall(FrameMatchedMetric):
                 "class": ((), torch.int64),
                 "l2": ((horizons,), torch.float32),
                 "l2_valid": ((horizons,), torch.int64),
+                "l2_zero": ((horizons,), torch.float32),
+                "disp_pred": ((horizons,), torch.float32),
+                "disp_true": ((horizons,), torch.float32),
+                "moving": ((), torch.int64),
             },
             **kwargs,
         )
@@ -155,21 +179,38 @@ class ForecastL2AtRecall(FrameMatchedMetric):
         is_tp = matched >= 0
         gt_row = matched.clamp_min(0)
         count = pred_class.shape[0]
+        zeros = torch.zeros(count, index.shape[0])
         if target["trajectory"].shape[0] == 0:
-            errors = torch.zeros(count, index.shape[0])
+            errors, zero_errors, pred_disp, true_disp = zeros, zeros, zeros, zeros
             valid = torch.zeros(count, index.shape[0], dtype=torch.bool)
+            moving = torch.zeros(count, dtype=torch.int64)
         else:
-            gt_centres = target["trajectory"][gt_row][:, index].to(torch.float64)  # (N, K, 2)
-            pred_centres = pred["trajectory"][:, index].to(torch.float64)
+            gt_trajectory = target["trajectory"][gt_row].to(torch.float64)  # (N, T+1, 2)
+            gt_valid = target["valid"][gt_row].bool()
+            pred_trajectory = pred["trajectory"].to(torch.float64)
+            gt_centres, pred_centres = gt_trajectory[:, index], pred_trajectory[:, index]  # (N, K, 2)
             errors = torch.linalg.vector_norm(pred_centres - gt_centres, dim=-1)
-            valid = target["valid"][gt_row][:, index].bool() & is_tp.unsqueeze(1)
-            errors = torch.where(valid, errors, torch.zeros_like(errors))
+            zero_errors = torch.linalg.vector_norm(pred_trajectory[:, :1] - gt_centres, dim=-1)
+            pred_disp = torch.linalg.vector_norm(pred_centres - pred_trajectory[:, :1], dim=-1)
+            true_disp = torch.linalg.vector_norm(gt_centres - gt_trajectory[:, :1], dim=-1)
+            valid = gt_valid[:, index] & is_tp.unsqueeze(1)
+            horizon = max(self.time_index) + 1
+            travelled = torch.linalg.vector_norm(gt_trajectory[:, :horizon] - gt_trajectory[:, :1], dim=-1)
+            travelled = torch.where(gt_valid[:, :horizon], travelled, torch.zeros_like(travelled))
+            moving = (travelled.amax(dim=1) >= self.moving_threshold).long()
+            errors, zero_errors, pred_disp, true_disp = (
+                torch.where(valid, value, torch.zeros_like(value)) for value in (errors, zero_errors, pred_disp, true_disp)
+            )
         return {
             "score": pred["scores"].float(),
             "tp": is_tp.long(),
             "class": pred_class,
             "l2": errors.float(),
             "l2_valid": valid.long(),
+            "l2_zero": zero_errors.float(),
+            "disp_pred": pred_disp.float(),
+            "disp_true": true_disp.float(),
+            "moving": moving,
         }
 
     def compute(self) -> dict[str, torch.Tensor]:
@@ -188,6 +229,21 @@ class ForecastL2AtRecall(FrameMatchedMetric):
             )
             for position, time in enumerate(self.times):
                 results[f"{name}/l2@{time}s"] = mean[position]
+            selected = states["det_score"][mine].to(torch.float64) >= threshold  # none when threshold is NaN
+            use = states["det_l2_valid"][mine].bool() & selected.unsqueeze(1)  # (D, K)
+            is_moving = states["det_moving"][mine].bool().unsqueeze(1)
+            subsets = {"": use, "_moving": use & is_moving, "_static": use & ~is_moving}
+            for suffix, subset in subsets.items():
+                values = {
+                    f"l2@{{}}s/zero_motion{suffix}": _masked_mean(states["det_l2_zero"][mine], subset),
+                }
+                if suffix:
+                    values[f"l2@{{}}s/{suffix[1:]}"] = _masked_mean(states["det_l2"][mine], subset)
+                    values[f"displacement@{{}}s/{suffix[1:]}_pred"] = _masked_mean(states["det_disp_pred"][mine], subset)
+                    values[f"displacement@{{}}s/{suffix[1:]}_true"] = _masked_mean(states["det_disp_true"][mine], subset)
+                for pattern, per_time in values.items():
+                    for position, time in enumerate(self.times):
+                        results[f"{name}/" + pattern.format(time)] = per_time[position]
             results[f"{name}/recall"] = recall
             results[f"{name}/score_threshold"] = threshold
         return results

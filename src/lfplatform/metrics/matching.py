@@ -32,6 +32,10 @@ class MetricInputError(ValueError):
     """Predictions, targets or metric options that do not follow the documented format."""
 
 
+DIFFICULTY_LEVELS: dict[str, int] = {"LEVEL_1": 6, "LEVEL_2": 1}
+"""Waymo's difficulty levels as the fewest LiDAR points in the box at t = 0: LEVEL_1 more than 5, LEVEL_2 at least 1."""
+
+
 def resolve_classes(classes: Sequence[str] | Mapping[str, int]) -> dict[str, int]:
     """Class name -> label id.
 
@@ -168,6 +172,11 @@ class FrameMatchedMetric(Metric):
     copy id) is added here. Frame-level states: ``frame_key``, ``frame_copy`` (F,) int64 and ``frame_gt_count``
     (F, C) int64 ground truths per class inside the RoI.
 
+    Difficulty levels (Waymo's convention): with ``min_points`` set, targets carry "num_points" (M,) (LiDAR points
+    in the box at t = 0) and ground truths with fewer points are *ignored*: they are matched like any other, but a
+    detection matched to one is dropped (neither true nor false positive) and they are not counted. LEVEL_1 is
+    ``min_points=6`` (more than 5 points), LEVEL_2 ``min_points=1`` (:data:`DIFFICULTY_LEVELS`).
+
     Every state is a list reduced by ``"cat"``. A rank that saw no frames may call ``update([], [])``; even without
     it the states are padded with correctly shaped empty tensors before syncing, so gloo never sees a missing or
     mis-shaped state.
@@ -185,9 +194,13 @@ class FrameMatchedMetric(Metric):
         iou_thresholds: Mapping[str, float],
         roi: RegionOfInterest | str | Mapping[str, Any] | None,
         detection_fields: Mapping[str, tuple[tuple[int, ...], torch.dtype]],
+        min_points: int | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
+        if min_points is not None and (isinstance(min_points, bool) or int(min_points) < 0):
+            raise MetricInputError(f"min_points must be a point count >= 0 or None, got {min_points!r}")
+        self.min_points = None if min_points is None else int(min_points)
         self.class_ids = resolve_classes(classes)
         self.class_names = list(self.class_ids)
         self.iou_thresholds = {name: float(iou_thresholds[name]) for name in self.class_names}
@@ -281,7 +294,8 @@ class FrameMatchedMetric(Metric):
         for position, (pred_frame, target_frame) in enumerate(zip(preds, targets)):
             where_pred, where_target = f"preds[{position}]", f"targets[{position}]"
             pred = self._load_frame(pred_frame, ("boxes", "scores", "labels", *self.pred_keys), where_pred)
-            target = self._load_frame(target_frame, ("boxes", "labels", *self.target_keys), where_target)
+            level_keys = ("num_points",) if self.min_points is not None else ()
+            target = self._load_frame(target_frame, ("boxes", "labels", *self.target_keys, *level_keys), where_target)
             if pred["scores"].ndim != 1 or not bool(torch.isfinite(pred["scores"]).all()):
                 raise MetricInputError(f"{where_pred}['scores'] must be (N,) finite confidences")
             self._check_frame(pred, target, f"frame {position}")
@@ -304,10 +318,16 @@ class FrameMatchedMetric(Metric):
 
             iou = bev_iou(pred["boxes"].double(), target["boxes"].double())
             matched = greedy_match(iou, pred["scores"], pred_class, gt_class, self._threshold_per_index)
+            if self.min_points is not None:
+                ignored = target["num_points"].to(torch.int64) < self.min_points  # (M,)
+                drop = (matched >= 0) & ignored[matched.clamp_min(0)] if ignored.numel() else matched < -1
+                pred = {name: value[~drop] for name, value in pred.items()}
+                pred_class, matched = pred_class[~drop], matched[~drop]
+                gt_class = torch.where(ignored, torch.full_like(gt_class, num_classes), gt_class)
 
             rows["frame_key"].append(torch.tensor([key], dtype=torch.int64))
             rows["frame_copy"].append(torch.tensor([copy], dtype=torch.int64))
-            rows["frame_gt_count"].append(torch.bincount(gt_class, minlength=num_classes).unsqueeze(0))
+            rows["frame_gt_count"].append(torch.bincount(gt_class, minlength=num_classes + 1)[:num_classes].unsqueeze(0))
             rows["det_copy"].append(torch.full((pred_class.shape[0],), copy, dtype=torch.int64))
             for name, value in self._detection_rows(pred, target, pred_class, matched).items():
                 rows[f"det_{name}"].append(value)
@@ -361,6 +381,7 @@ class FrameMatchedMetric(Metric):
 
 __all__ = [
     "DEFAULT_IOU_THRESHOLDS",
+    "DIFFICULTY_LEVELS",
     "FrameMatchedMetric",
     "MetricInputError",
     "frame_key",

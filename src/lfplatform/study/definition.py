@@ -27,7 +27,8 @@ from typing import Any
 import yaml
 
 DEFINITIONS = Path(__file__).resolve().parent / "definitions"
-ORDERING_METRIC = re.compile(r"^(AP/[a-z_]+|[a-z_]+/l2@\d+\.\d+s)$")
+# [<LEVEL>/]AP/<class> or [<LEVEL>/]<class>/l2@<seconds>s[/moving|/static]; no level prefix: the headline level.
+ORDERING_METRIC = re.compile(r"^([A-Z][A-Z0-9_]*/)?(AP/[a-z_]+|[a-z_]+/l2@\d+\.\d+s(/moving|/static)?)$")
 
 
 class StudyDefinitionError(ValueError):
@@ -67,7 +68,7 @@ class Ordering:
 
     @property
     def higher_is_better(self) -> bool:
-        return self.metric.startswith("AP/")
+        return "/AP/" in f"/{self.metric}"  # AP/<class> or <LEVEL>/AP/<class>
 
 
 @dataclass(frozen=True)
@@ -168,7 +169,7 @@ def load_study(name_or_path: str) -> Study:
             raise StudyDefinitionError(f"{where}: each ordering is {{better, worse, metric}}, got {entry!r}")
         if not ORDERING_METRIC.match(str(entry["metric"])):
             raise StudyDefinitionError(
-                f"{where}: ordering metric {entry['metric']!r} is not AP/<class> or <class>/l2@<seconds>s (e.g. vehicle/l2@3.0s)"
+                f"{where}: ordering metric {entry['metric']!r} is not [LEVEL/]AP/<class> or [LEVEL/]<class>/l2@<seconds>s[/moving|/static] (e.g. vehicle/l2@3.0s/moving)"
             )
         orderings.append(Ordering(str(entry["better"]), str(entry["worse"]), str(entry["metric"])))
     for key in list(calibration) + [o.better for o in orderings] + [o.worse for o in orderings]:

@@ -13,11 +13,14 @@ from typing import Any, Callable
 
 import lightning as L
 import torch
+from torch import nn
+from torchmetrics.classification import BinaryPrecision, BinaryRecall
 
 from lfplatform.data.batch import Batch
 from lfplatform.data.structures import CLASS_NAMES
 from lfplatform.decode.postprocess import detect_objects
 from lfplatform.decode.zero_motion import apply_forecast, check_forecast
+from lfplatform.errors import UserError
 from lfplatform.evaluation.figures import log_calibration_figure, log_validation_figures
 from lfplatform.losses import LaserFlowLoss
 from lfplatform.metrics import BEVAveragePrecision, ForecastL2AtRecall, RegionOfInterest, TrajectoryCalibration
@@ -25,6 +28,13 @@ from lfplatform.model.network import LaserFlowNet
 from lfplatform.training.optim import build_optimizer, lr_factor
 
 log = logging.getLogger(__name__)
+
+class EvaluationConfigError(UserError, ValueError):
+    """An evaluation config the metrics cannot use; the message names the key and the fix."""
+
+
+# The one level of a run without difficulty levels (evaluation.levels empty): every ground truth counts.
+ALL_LEVELS = "all"
 
 # Hooks through which dashboards receive figures during evaluation: called as hook(module, batch, head_output,
 # detections, targets, stage=stage) on the first `evaluation.log_images` batches of each validation/test epoch.
@@ -77,33 +87,70 @@ class LaserFlowModule(L.LightningModule):
         self.last_calibration: dict[str, Any] = {}
         self.last_metrics_step = -1
         self._forward_seconds, self._forward_samples = 0.0, 0
+        diagnostics = dict((config or {}).get("diagnostics") or {})
+        self.grad_norm_every = int(diagnostics.get("grad_norm_every", 0))
+        if self.grad_norm_every < 0:
+            raise EvaluationConfigError(f"diagnostics.grad_norm_every must be >= 0 (0: off), got {self.grad_norm_every}")
         self._build_metrics()
 
     # ------------------------------------------------------------------ metrics
     def _build_metrics(self) -> None:
+        """One AP and one forecast metric per difficulty level (``evaluation.levels``: name -> fewest points at
+        t = 0; empty for one unfiltered level); calibration and the pixel classifier scores on the headline level."""
         names = self.classes[1:]
         ev = self.evaluation_cfg
         roi = RegionOfInterest.from_config(ev.get("roi", "full"))
         ap_iou = {n: float(ev.get("ap_iou", {}).get(n, 0.5)) for n in names}
         recall = {n: float(ev.get("forecast_recall", {}).get(n, 0.8)) for n in names}
-        self.ap_metric = BEVAveragePrecision(iou_threshold=ap_iou, classes=names, roi=roi)
-        self.forecast_metric = ForecastL2AtRecall(
-            recall=recall,
-            iou_threshold=float(ev.get("forecast_iou", 0.5)),
-            times=tuple(float(t) for t in ev.get("forecast_times", (0.0, 1.0, 3.0))),
-            time_step=self.future_interval,
-            classes=names,
-            roi=roi,
-        )
+        levels = {str(k): int(v) for k, v in (ev.get("levels") or {}).items()}
+        headline = ev.get("headline_level")
+        if levels and headline not in levels:
+            raise EvaluationConfigError(
+                f"evaluation.headline_level must name one of evaluation.levels ({', '.join(levels)}), got {headline!r}"
+            )
+        self.levels: dict[str, int | None] = levels or {ALL_LEVELS: None}
+        self.headline_level = headline if levels else ALL_LEVELS
+        self.ap_metrics = nn.ModuleDict({
+            level: BEVAveragePrecision(iou_threshold=ap_iou, classes=names, roi=roi, min_points=points)
+            for level, points in self.levels.items()
+        })  # fmt: skip
+        self.forecast_metrics = nn.ModuleDict({
+            level: ForecastL2AtRecall(
+                recall=recall,
+                iou_threshold=float(ev.get("forecast_iou", 0.5)),
+                times=tuple(float(t) for t in ev.get("forecast_times", (0.0, 1.0, 3.0))),
+                time_step=self.future_interval,
+                classes=names,
+                roi=roi,
+                moving_threshold=float(ev.get("moving_threshold", 1.0)),
+                min_points=points,
+            )
+            for level, points in self.levels.items()
+        })  # fmt: skip
         self.calibration_metric = TrajectoryCalibration(
-            time_steps=self.network.head.num_time_steps, iou_threshold=float(ev.get("forecast_iou", 0.5)), classes=names
+            time_steps=self.network.head.num_time_steps,
+            iou_threshold=float(ev.get("forecast_iou", 0.5)),
+            classes=names,
+            points=str(ev.get("calibration_points", "corners")),
+            min_points=self.levels[self.headline_level],
         )
+        self.pixel_precision = BinaryPrecision()
+        self.pixel_recall = BinaryRecall()
 
     def frame_targets(self, batch: Batch) -> list[dict[str, torch.Tensor]]:
         """Ground truth per frame in head class indices: boxes (M, 5) at t=0, labels (M,), trajectory
         (M, T+1, 2), valid (M, T+1), yaw (M, T+1)."""
         labels = self.class_lookup[batch.box_class]
         keep = (labels > 0) & batch.box_valid[..., 0]
+        if batch.box_points is None:
+            if any(points is not None for points in self.levels.values()):
+                raise EvaluationConfigError(
+                    "evaluation.levels needs the points per object (Batch.box_points), which this batch lacks; "
+                    "build batches with SampleBuilder.collate or set evaluation.levels={}"
+                )
+            points = torch.zeros_like(batch.box_class)
+        else:
+            points = batch.box_points
         return [
             {
                 "boxes": batch.boxes[b, keep[b], 0],
@@ -111,6 +158,7 @@ class LaserFlowModule(L.LightningModule):
                 "trajectory": batch.boxes[b, keep[b], :, :2],
                 "yaw": batch.boxes[b, keep[b], :, 4],
                 "valid": batch.box_valid[b, keep[b]],
+                "num_points": points[b, keep[b]],
                 "frame_id": batch.frame_id[b] if batch.frame_id else None,
             }
             for b in range(batch.batch_size)
@@ -145,7 +193,20 @@ class LaserFlowModule(L.LightningModule):
             self.log("train/skipped_nonfinite_steps", float(self.skipped_steps), on_step=True)
             return None
         self._log_losses("train", losses, batch.batch_size)
+        if self.grad_norm_every and self.global_step % self.grad_norm_every == 0:
+            self._log_shared_gradient_norms(losses)
         return total
+
+    def _log_shared_gradient_norms(self, losses: dict[str, torch.Tensor]) -> None:
+        """L2 norm of the gradient that each loss term (L_cls and lambda L_reg, as weighted in the total) sends
+        to the shared layers (fusion and backbone): which term drives the features. Two extra backward passes
+        through the shared layers, every ``diagnostics.grad_norm_every`` steps."""
+        shared = [p for module in (self.network.fusion, self.network.backbone) for p in module.parameters() if p.requires_grad]
+        terms = {"cls": losses["cls"], "reg": self.loss.lambda_reg * losses["reg"]}
+        for name, term in terms.items():
+            grads = torch.autograd.grad(term, shared, retain_graph=True, allow_unused=True)
+            norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads if g is not None]))
+            self.log(f"train/grad_norm_shared_{name}", norm, on_step=True, on_epoch=False, batch_size=1)
 
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
         self._evaluate_batch("val", batch, batch_idx)
@@ -164,12 +225,23 @@ class LaserFlowModule(L.LightningModule):
         self._log_losses(stage, losses, batch.batch_size)
         detections = self.detect(out, batch)
         targets = self.frame_targets(batch)
-        self.ap_metric.update(detections, targets)
-        self.forecast_metric.update(detections, targets)
+        for level in self.levels:
+            self.ap_metrics[level].update(detections, targets)
+            self.forecast_metrics[level].update(detections, targets)
         self.calibration_metric.update(detections, targets)
+        self._update_pixel_scores(out, batch)
         if batch_idx < int(self.evaluation_cfg.get("log_images", 0)):
             for hook in self.figure_hooks:
                 hook(self, batch, out, detections, targets, stage=stage)
+
+    def _update_pixel_scores(self, out, batch: Batch) -> None:
+        """Classifier precision / recall over the current sweep's valid pixels: object (any foreground class)
+        at probability >= 0.5 against the target class."""
+        valid = batch.valid[:, 0]
+        foreground_probability = 1.0 - torch.softmax(out.logits.float(), dim=1)[:, 0]
+        target = self.class_lookup[batch.cls] > 0
+        self.pixel_precision.update(foreground_probability[valid], target[valid].long())
+        self.pixel_recall.update(foreground_probability[valid], target[valid].long())
 
     def detect(self, out, batch: Batch) -> list[dict[str, torch.Tensor]]:
         """Objects per frame (see lfplatform.decode.postprocess.detect_objects), with frame ids; with
@@ -191,12 +263,20 @@ class LaserFlowModule(L.LightningModule):
 
     def _log_metrics(self, stage: str) -> None:
         results: dict[str, float] = {}
-        for name, value in self.ap_metric.compute().items():
-            results[f"AP/{name}"] = float(value)
-        for name, value in self.forecast_metric.compute().items():
-            results[name] = float(value)
+        for level in self.levels:
+            level_results = {f"AP/{name}": float(value) for name, value in self.ap_metrics[level].compute().items()}
+            level_results.update({name: float(value) for name, value in self.forecast_metrics[level].compute().items()})
+            if level == self.headline_level:
+                results.update(level_results)
+            if level != ALL_LEVELS:
+                results.update({f"{level}/{name}": value for name, value in level_results.items()})
         calibration = self.calibration_metric.compute()
         results["calibration/miscalibration"] = float(calibration["miscalibration"])
+        for axis in ("along", "cross"):
+            per_step = [v for k, v in calibration.items() if k.startswith(f"miscalibration/{axis}/")]
+            results[f"calibration/miscalibration_{axis}"] = float(torch.nanmean(torch.stack(per_step)))
+        results["pixels/precision"] = float(self.pixel_precision.compute())
+        results["pixels/recall"] = float(self.pixel_recall.compute())
         if self._forward_samples:
             results["runtime/forward_ms_per_sample"] = 1000.0 * self._forward_seconds / self._forward_samples
         results["model/parameters"] = float(sum(p.numel() for p in self.network.parameters()))
@@ -204,7 +284,8 @@ class LaserFlowModule(L.LightningModule):
         self.last_calibration = {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in calibration.items()}
         if int(self.evaluation_cfg.get("log_images", 0)) > 0:
             log_calibration_figure(self, self.last_calibration, stage=stage)
-        for metric in (self.ap_metric, self.forecast_metric, self.calibration_metric):
+        for metric in (*self.ap_metrics.values(), *self.forecast_metrics.values(), self.calibration_metric,
+                       self.pixel_precision, self.pixel_recall):
             metric.reset()
         self.last_metrics = results
         self.last_metrics_step = self.global_step

@@ -1,17 +1,19 @@
-# The paper's ablations (Tables III and IV), its multi-class table (Table V) and calibration figure, rerun on
-# data=simbench on 2 CPU cores: 8 trained models x 2 seeds, at most 100 minutes in all (see docs/results.md).
+# The paper's ablations (Tables III and IV), its multi-class table (Table V) and calibration figure on the CPU
+# benchmark data=simbench (version 2), with the CPU recipe (model/loss=cpu): 8 trained models x 3 seeds.
+# The per-row budget comes from the proposed model's validation learning curve (docs/results.md, "Training
+# recipe"): 900 steps of batch 4, about 20 minutes per row on 2 quiet cores, about 8 hours for the study.
 #   lfplatform ablate --background            (resumable: rerun the same command to continue)
 name: simbench
-seeds: [0, 1]
+seeds: [0, 1, 2]
 # Overrides of every run, fit and test. The network groups default to +fusion=proposed
 # +curriculum=uncertainty +head=vehicle; each row changes only what its ablation changes.
 common:
   - data=simbench
   - model=small
   - trainer=cpu
-  - trainer.max_steps=400
-  - trainer.val_check_interval=100     # also the checkpoint interval, so a stopped run resumes
-  - trainer.limit_val_batches=8
+  - trainer.max_steps=900
+  - trainer.val_check_interval=225     # also the checkpoint interval, so a stopped run resumes
+  - trainer.limit_val_batches=1.0
   - logger=tensorboard
   - evaluation.log_images=0
 rows:
@@ -28,17 +30,18 @@ rows:
     evaluate: proposed                 # no training: the proposed model's checkpoint, t = 0 boxes held still
     overrides: [evaluation.forecast=zero_motion]
 tables:
-  - title: Ablation Study on Multi-Sweep Fusion (paper Table III)
+  - title: Ablation Study on Multi-Sweep Fusion (paper Table III), LEVEL_1 vehicles
     rows: [early_fusion, no_transformer, global_ego_motion, proposed, zero_motion]
     classes: [vehicle]
-  - title: Ablation Study on the Training Procedure (paper Table IV)
+  - title: Ablation Study on the Training Procedure (paper Table IV), LEVEL_1 vehicles
     rows: [no_uncertainty, no_curriculum, weight_curriculum, proposed]
     classes: [vehicle]
-  - title: Full Sensor Range Multi-Class Detection and Motion Forecasting (paper Table V)
+  - title: Full Sensor Range Multi-Class Detection and Motion Forecasting (paper Table V), LEVEL_1
     rows: [{proposed: Vehicle Only}, multiclass]
     classes: [vehicle, bicycle, pedestrian]
 calibration: [proposed]
-# The paper's claims, checked by the report: `better` has the lower L2 (or higher AP) than `worse`.
+# The paper's claims, checked by the report per seed: `better` has the lower L2 (or higher AP) than `worse`.
+# Unprefixed metrics are the headline level (LEVEL_1); LEVEL_2/... the same on every vehicle with a point.
 orderings:
   - {better: proposed, worse: early_fusion, metric: vehicle/l2@3.0s}
   - {better: proposed, worse: no_transformer, metric: vehicle/l2@3.0s}
@@ -48,3 +51,8 @@ orderings:
   - {better: proposed, worse: no_uncertainty, metric: vehicle/l2@3.0s}
   - {better: proposed, worse: no_uncertainty, metric: AP/vehicle}
   - {better: proposed, worse: zero_motion, metric: vehicle/l2@3.0s}
+  - {better: proposed, worse: zero_motion, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: early_fusion, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: no_curriculum, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: early_fusion, metric: LEVEL_2/vehicle/l2@3.0s}
+  - {better: proposed, worse: no_uncertainty, metric: LEVEL_2/AP/vehicle}

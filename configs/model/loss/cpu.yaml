@@ -1,0 +1,14 @@
+# The CPU recipe's objective (the default; docs/results.md, "Training recipe"): the same terms as the paper with
+# two normalisations changed so that a short CPU budget trains both heads:
+# - the focal loss is divided by the foreground pixel count (RetinaNet) instead of all pixels, and lambda = 1:
+#   at initialisation the paper's weighting gives the classifier 1/300 of the regression's gradient on the
+#   shared layers, and the classifier then barely learns in a few thousand steps;
+# - objects with fewer than 20 points get proportionally less regression weight (1 / max(n, 20) per pixel)
+#   instead of counting as much as a dense object: nearly empty objects held 44 % of the regression weight.
+# The paper's values: model/loss=paper.
+lambda_reg: 1.0
+gamma: 2.0
+uncertainty: true    # false: the paper's "No Uncertainty" row (mean only, L1 on the corners)
+cls_normalizer: foreground
+object_weight: capped
+object_weight_cap: 20

@@ -1,0 +1,8 @@
+# The paper's objective (Section III-C): focal loss averaged over all (valid) pixels, lambda = 4, gamma = 2,
+# every object's regression averaged over its pixels (each object counts once). Select with model/loss=paper.
+lambda_reg: 4.0
+gamma: 2.0
+uncertainty: true    # false: the paper's "No Uncertainty" row (mean only, L1 on the corners)
+cls_normalizer: valid
+object_weight: object
+object_weight_cap: 20
