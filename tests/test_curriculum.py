@@ -79,6 +79,8 @@ def test_weight_curriculum_weights():
         ({"num_time_steps": 3, "epsilon": 0.0}, "epsilon"),
         ({"num_time_steps": 3, "eta": -1.0}, "eta"),
         ({"num_time_steps": 3, "beta": 0.0}, "beta"),
+        ({"num_time_steps": 3, "anneal_fraction": 0.0}, "anneal_fraction must lie in"),
+        ({"num_time_steps": 3, "anneal_fraction": 1.5}, "anneal_fraction must lie in"),
     ],
 )
 def test_curriculum_rejects_bad_parameters(kwargs, message):
@@ -92,6 +94,7 @@ def test_registry_and_configs_build_every_curriculum():
     for name, cls in (("none", NoCurriculum), ("uncertainty", UncertaintyCurriculum), ("weight", WeightCurriculum)):
         config = OmegaConf.load(CONFIG_DIR / f"{name}.yaml")
         assert config.name == name and config.eta == 1.0 and config.epsilon == 0.05 and config.beta is None
+        assert config.anneal_fraction == 0.5  # the paper's
         curriculum = build_curriculum(config.name, 7, eta=config.eta, epsilon=config.epsilon, beta=config.beta)
         assert isinstance(curriculum, cls) and curriculum.num_time_steps == 7
 
@@ -140,6 +143,12 @@ def test_alpha_follows_exponential_schedule_and_is_logged(tmp_path):
     assert [a for _, a in module.seen] == pytest.approx([math.exp(-beta * k) for k in range(8)])
     assert module.seen[4][1] == pytest.approx(0.01)  # half-way
     assert trainer.callback_metrics["curriculum/alpha"].item() == pytest.approx(math.exp(-beta * 7))
+
+
+def test_anneal_fraction_sets_where_alpha_reaches_one_percent(tmp_path):
+    module = ToyModule(UncertaintyCurriculum(3, anneal_fraction=0.25))
+    _trainer(tmp_path, 2, callbacks=[AlphaAnnealing()], enable_checkpointing=False).fit(module, _loader())
+    assert module.seen[2][1] == pytest.approx(0.01)  # a quarter of 8 steps
 
 
 def test_explicit_beta_and_no_curriculum(tmp_path):

@@ -9,15 +9,15 @@ import lightning
 
 from lfplatform.curriculum.curricula import Curriculum, CurriculumError
 
-ALPHA_AT_HALF_TRAINING = 0.01
+ALPHA_AT_END_OF_ANNEALING = 0.01
 
 
 class AlphaAnnealing(lightning.Callback):
     """Before every training batch set ``pl_module.curriculum``'s alpha to exp(-beta k), k = trainer.global_step.
 
-    beta is the curriculum's ``beta`` when set, else ln(100) / (0.5 * trainer.estimated_stepping_batches), so
-    alpha <= 0.01 from half-way through training on (the paper's "alpha ~ 0 half-way"). The value in use is
-    logged as "curriculum/alpha".
+    beta is the curriculum's ``beta`` when set, else ln(100) / (anneal_fraction * trainer.estimated_stepping_batches),
+    so alpha <= 0.01 from that share of training on (default 0.5: the paper's "alpha ~ 0 half-way"). The value in
+    use is logged as "curriculum/alpha".
 
     Stateless by design: alpha is a function of the global step alone, and Lightning restores the global step
     from a checkpoint, so a resumed run sees exactly the alpha sequence of an uninterrupted one without the
@@ -43,7 +43,7 @@ class AlphaAnnealing(lightning.Callback):
                 f"cannot derive beta from a training length of {total_steps} steps; set max_steps or "
                 "max_epochs on the Trainer, or give the curriculum an explicit beta"
             )
-        return math.log(1.0 / ALPHA_AT_HALF_TRAINING) / (0.5 * total_steps)
+        return math.log(1.0 / ALPHA_AT_END_OF_ANNEALING) / (curriculum.anneal_fraction * total_steps)
 
     def on_train_batch_start(
         self, trainer: lightning.Trainer, pl_module: lightning.LightningModule, batch: Any, batch_idx: int

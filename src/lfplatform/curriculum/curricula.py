@@ -30,12 +30,15 @@ class Curriculum:
         eta: extra ground-truth scale of the last step at alpha = 1, metres (>= 0).
         epsilon: ground-truth scale floor, metres (> 0).
         beta: decay rate of alpha = exp(-beta k) per optimizer step, or None to let the callback choose it
-            so that alpha <= 0.01 half-way through training.
+            so that alpha reaches 0.01 after ``anneal_fraction`` of the training steps.
+        anneal_fraction: with beta None, the share of training after which alpha <= 0.01, in (0, 1] (paper:
+            "alpha ~ 0 half-way through training", 0.5).
     """
 
     name: str = ""
 
-    def __init__(self, num_time_steps: int, eta: float = 1.0, epsilon: float = 0.05, beta: float | None = None):
+    def __init__(self, num_time_steps: int, eta: float = 1.0, epsilon: float = 0.05, beta: float | None = None,
+                 anneal_fraction: float = 0.5):
         if isinstance(num_time_steps, bool) or not isinstance(num_time_steps, numbers.Integral) or num_time_steps < 1:
             raise CurriculumError(f"num_time_steps (T+1) must be an int >= 1, got {num_time_steps!r}")
         if not (math.isfinite(eta) and eta >= 0):
@@ -47,7 +50,10 @@ class Curriculum:
         self.num_time_steps = int(num_time_steps)
         self.eta = float(eta)
         self.epsilon = float(epsilon)
+        if not (math.isfinite(anneal_fraction) and 0.0 < anneal_fraction <= 1.0):
+            raise CurriculumError(f"anneal_fraction must lie in (0, 1] (paper: 0.5), got {anneal_fraction!r}")
         self.beta = None if beta is None else float(beta)
+        self.anneal_fraction = float(anneal_fraction)
         self._alpha = 1.0
 
     @property
@@ -108,8 +114,9 @@ class NoCurriculum(Curriculum):
 
     name = "none"
 
-    def __init__(self, num_time_steps: int, eta: float = 1.0, epsilon: float = 0.05, beta: float | None = None):
-        super().__init__(num_time_steps, eta, epsilon, beta)
+    def __init__(self, num_time_steps: int, eta: float = 1.0, epsilon: float = 0.05, beta: float | None = None,
+                 anneal_fraction: float = 0.5):
+        super().__init__(num_time_steps, eta, epsilon, beta, anneal_fraction)
         self._alpha = 0.0
 
     def set_alpha(self, alpha: float) -> None:
