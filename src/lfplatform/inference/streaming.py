@@ -189,7 +189,9 @@ def warp_and_concatenate(
     num_previous, channels, h, w = previous.shape
     if num_previous == 0:
         return current
-    warped, mask = warp_to_current_frame(previous, xyz, valid, sweep_to_current, fusion.beam_elevations, w)
+    warped, mask = warp_to_current_frame(
+        previous, xyz, valid, sweep_to_current, fusion.beam_elevations, w, fusion.elevation_limits
+    )
     per_sweep = torch.cat([warped, mask], dim=1).reshape(1, num_previous * (channels + 1), h, w)
     return torch.cat([current, per_sweep], dim=1)
 

@@ -65,6 +65,11 @@ class RuntimeConfig:
         return config
 
 
+def is_channels_last(tensor: torch.Tensor) -> bool:
+    """True for a 4-d tensor stored NHWC (and not also NCHW-contiguous, as a one-channel or 1 x 1 map is)."""
+    return tensor.dim() == 4 and tensor.is_contiguous(memory_format=torch.channels_last) and not tensor.is_contiguous()
+
+
 def memory_format_of(network: nn.Module) -> torch.memory_format:
     """channels_last if the network's 4-d convolution weights are stored NHWC, else contiguous_format."""
     for module in network.modules():

@@ -61,6 +61,7 @@ def warp_to_current_frame(
     sweep_to_current: torch.Tensor,
     beam_elevations: torch.Tensor,
     width: int,
+    limits: tuple[float, float] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Warp N previous-sweep feature maps into their current sweep's image frame.
 
@@ -71,6 +72,8 @@ def warp_to_current_frame(
         sweep_to_current: (N, 4, 4) P_0 P_s^-1 of each image.
         beam_elevations: (H,) radians, row order (row 0 highest) of the current sensor.
         width: W, columns per revolution of the current image.
+        limits: ``elevation_limits(beam_elevations)``, computed once by the caller (reading them from a
+            device tensor on every call would wait for the device); None computes them here.
 
     Returns:
         warped (N, C, H, W): features of the nearest point landing on each current pixel, 0 where none does;
@@ -88,7 +91,7 @@ def warp_to_current_frame(
         ranges, azimuths, elevations = spherical_coordinates(moved)
         rows = elevation_to_row(elevations, beam_elevations.to(moved.device, torch.float32))
         cols = azimuth_to_column(azimuths, w)
-        lowest, highest = elevation_limits(beam_elevations)
+        lowest, highest = elevation_limits(beam_elevations) if limits is None else limits
         kept = valid.bool() & (ranges > 0) & (elevations >= lowest) & (elevations <= highest)
         image_index = torch.arange(n, device=features.device).view(n, 1, 1)
         # Dropped points go to one extra slot past the last pixel, which is discarded at the end.

@@ -10,6 +10,7 @@ from torch import nn
 from lfplatform.data.batch import Batch
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.model.blocks import NetworkInputError, require_positive_int
+from lfplatform.model.warp import elevation_limits
 
 
 class Fusion(nn.Module, abc.ABC):
@@ -25,6 +26,7 @@ class Fusion(nn.Module, abc.ABC):
     Attributes:
         out_channels: F, channels of the fused map.
         beam_elevations: (H,) buffer, beam elevations in radians, row order.
+        elevation_limits: (lowest, highest) elevation still assigned to a beam (:func:`~lfplatform.model.warp.elevation_limits`).
     """
 
     out_channels: int
@@ -40,6 +42,8 @@ class Fusion(nn.Module, abc.ABC):
         self.num_sweeps = require_positive_int(num_sweeps, "num_sweeps", name)
         self.sensor = sensor
         self.register_buffer("beam_elevations", sensor.elevations(), persistent=False)
+        # Python floats, so that the warp does not read them back from a (device) tensor on every forward
+        self.elevation_limits = elevation_limits(sensor.elevations())
 
     def check_batch(self, batch: Batch) -> None:
         """Raise a one-line :class:`NetworkInputError` if ``batch`` does not fit this fusion."""

@@ -73,7 +73,9 @@ class EarlyFusion(Fusion):
         range_ratio = torch.where(own_range > 0, current_range / own_range.clamp_min(1e-6), 0.0)
         rendered_range = images[:, names.index("range")] * range_ratio.to(images.dtype)
         point_channels = torch.stack([rendered_range, images[:, names.index("intensity")]], dim=1)
-        warped, mask = warp_to_current_frame(point_channels, xyz, valid, poses, self.beam_elevations, w)
+        warped, mask = warp_to_current_frame(
+            point_channels, xyz, valid, poses, self.beam_elevations, w, self.elevation_limits
+        )
         return torch.cat([warped, mask], dim=1).reshape(b, num_previous * len(RENDERED_CHANNELS), h, w)
 
     def forward(self, batch: Batch) -> torch.Tensor:

@@ -23,6 +23,7 @@ from lfplatform.data.sensor import SensorSpec
 from lfplatform.geometry.projection import column_to_azimuth
 from lfplatform.model.blocks import NetworkInputError, require_positive_int, residual_stack
 from lfplatform.model.fusion.base import Fusion
+from lfplatform.model.runtime import is_channels_last
 from lfplatform.model.warp import warp_to_current_frame
 from lfplatform.registry import FUSION
 
@@ -106,21 +107,41 @@ class SweepFeatureFusion(Fusion):
         """batch (images (B, S+1, C, H, W), ...) -> (B, out_channels, H, W)."""
         self.check_batch(batch)
         b, s1, c, h, w = batch.images.shape
-        features = self.feature_net(batch.images.reshape(b * s1, c, h, w)).reshape(b, s1, self.channels, h, w)
-        current = features[:, 0]
+        images = batch.images.reshape(b * s1, c, h, w)
+        if is_channels_last(self.feature_net[0].conv1.weight):  # once here, not in each first convolution
+            images = images.contiguous(memory_format=torch.channels_last)
+        features = self.feature_net(images)  # (B (S+1), F, H, W)
+        # With channels-last weights the maps are NHWC in memory; the splits and concatenations below then
+        # work on the NHWC view, so that no reshape silently turns a map back into NCHW (a copy, then another
+        # one in the next convolution). The values are the same either way.
+        nhwc = is_channels_last(features)
+        current = features.unflatten(0, (b, s1))[:, 0]
         num_previous = s1 - 1
         if num_previous == 0:
             return current
-        previous = features[:, 1:].reshape(b * num_previous, self.channels, h, w)
+        if nhwc:
+            previous = features.permute(0, 2, 3, 1).unflatten(0, (b, s1))[:, 1:]
+            previous = previous.reshape(b * num_previous, h, w, self.channels).permute(0, 3, 1, 2)
+        else:
+            previous = features.reshape(b, s1, self.channels, h, w)[:, 1:].reshape(b * num_previous, self.channels, h, w)
         xyz = batch.xyz[:, 1:].reshape(b * num_previous, h, w, 3)
         valid = batch.valid[:, 1:].reshape(b * num_previous, h, w)
         poses = batch.sweep_to_current[:, 1:].reshape(b * num_previous, 4, 4)
         if self.transformer is not None:
             ego = ego_motion_features(xyz, valid, poses, self.ego_motion_frame).to(previous.dtype)
+            if nhwc:
+                ego = ego.contiguous(memory_format=torch.channels_last)
             previous = self.transformer(torch.cat([previous, ego], dim=1))
-        warped, mask = warp_to_current_frame(previous, xyz, valid, poses, self.beam_elevations, w)
-        per_sweep = torch.cat([warped, mask], dim=1).reshape(b, num_previous * (self.channels + 1), h, w)
-        return torch.cat([current, per_sweep], dim=1)
+        warped, mask = warp_to_current_frame(
+            previous, xyz, valid, poses, self.beam_elevations, w, self.elevation_limits
+        )
+        if not nhwc:
+            per_sweep = torch.cat([warped, mask], dim=1).reshape(b, num_previous * (self.channels + 1), h, w)
+            return torch.cat([current, per_sweep], dim=1)
+        # NHWC: (B S, H, W, F + 1) -> (B, H, W, S (F + 1)), channels ordered sweep by sweep as above
+        per_sweep = torch.cat([warped.permute(0, 2, 3, 1), mask.permute(0, 2, 3, 1)], dim=-1)
+        per_sweep = per_sweep.unflatten(0, (b, num_previous)).permute(0, 2, 3, 1, 4).reshape(b, h, w, -1)
+        return torch.cat([current.permute(0, 2, 3, 1), per_sweep], dim=-1).permute(0, 3, 1, 2)
 
 
 @FUSION.register("proposed")
