@@ -1,0 +1,93 @@
+"""Learning curves of one run from its ``csv/metrics.csv``: the figures the training recipe is judged by.
+
+    python -m lfplatform.study.curves outputs/<run> [--out curves.png] [--json curves.json]
+
+Panels: LEVEL_1 vehicle AP; L2 at 3 s on moving vehicles against the zero-motion reference on the same pairs;
+predicted vs true 3 s displacement on moving and on static vehicles; corner miscalibration; the classifier's
+pixel precision and recall; the gradient norm each loss term sends to the shared layers; and the training loss
+terms. Validation points are where the run validated; ``--json`` writes the same series as numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Sequence
+
+PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("AP at 0.7 IoU, LEVEL_1 vehicles", ("val/AP/vehicle", "val/LEVEL_2/AP/vehicle")),
+    ("L2 at 3 s on moving vehicles (m)", ("val/vehicle/l2@3.0s/moving", "val/vehicle/l2@3.0s/zero_motion_moving")),
+    ("3 s displacement (m)", ("val/vehicle/displacement@3.0s/moving_pred", "val/vehicle/displacement@3.0s/moving_true",
+                              "val/vehicle/displacement@3.0s/static_pred")),
+    ("corner miscalibration", ("val/calibration/miscalibration_along", "val/calibration/miscalibration_cross")),
+    ("pixel classifier (p >= 0.5)", ("val/pixels/precision", "val/pixels/recall")),
+    ("gradient norm on the shared layers", ("train/grad_norm_shared_cls", "train/grad_norm_shared_reg")),
+    ("loss", ("train/loss_cls", "train/loss_reg", "val/loss")),
+)
+
+
+class CurvesError(ValueError):
+    """A run folder without the metrics file the curves are read from."""
+
+
+def read_series(metrics_csv: Path) -> dict[str, list[tuple[int, float]]]:
+    """name -> [(step, value)] of every finite value in a Lightning CSVLogger file."""
+    if not metrics_csv.is_file():
+        raise CurvesError(f"{metrics_csv} not found; pass a run directory of lfplatform fit (it has csv/metrics.csv)")
+    series: dict[str, list[tuple[int, float]]] = {}
+    with open(metrics_csv, newline="") as stream:
+        for row in csv.DictReader(stream):
+            step = int(float(row.get("step") or 0))
+            for name, text in row.items():
+                if name in ("step", "epoch") or not text:
+                    continue
+                value = float(text)
+                if math.isfinite(value):
+                    series.setdefault(name, []).append((step, value))
+    return series
+
+
+def plot_curves(series: dict[str, list[tuple[int, float]]], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 4, figsize=(16, 6.5))
+    for ax, (panel, names) in zip(axes.flat, PANELS):
+        for name in names:
+            points = series.get(name, [])
+            if points:
+                steps, values = zip(*points)
+                ax.plot(steps, values, marker="o" if name.startswith("val/") else None, ms=3, lw=1.2,
+                        label=name.removeprefix("val/").removeprefix("train/"))
+        ax.set_title(panel, fontsize=9)
+        ax.set_xlabel("optimiser step", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=6)
+    axes.flat[-1].axis("off")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m lfplatform.study.curves", description=__doc__.split("\n")[0])
+    parser.add_argument("run", type=Path, help="run directory (outputs/<run>)")
+    parser.add_argument("--out", type=Path, help="PNG to write (default: <run>/curves.png)")
+    parser.add_argument("--json", type=Path, help="also write the panels' series as JSON")
+    args = parser.parse_args(argv)
+    series = read_series(args.run / "csv" / "metrics.csv")
+    wanted = {name for _, names in PANELS for name in names}
+    plot_curves(series, args.out or args.run / "curves.png", str(args.run))
+    if args.json:
+        args.json.write_text(json.dumps({k: v for k, v in series.items() if k in wanted}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
