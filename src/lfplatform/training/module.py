@@ -29,6 +29,7 @@ from lfplatform.training.optim import build_optimizer, lr_factor
 
 log = logging.getLogger(__name__)
 
+
 class EvaluationConfigError(UserError, ValueError):
     """An evaluation config the metrics cannot use; the message names the key and the fix."""
 
@@ -96,7 +97,8 @@ class LaserFlowModule(L.LightningModule):
     # ------------------------------------------------------------------ metrics
     def _build_metrics(self) -> None:
         """One AP and one forecast metric per difficulty level (``evaluation.levels``: name -> fewest points at
-        t = 0; empty for one unfiltered level); calibration and the pixel classifier scores on the headline level."""
+        t = 0; empty for one unfiltered level); calibration on the headline level; the pixel classifier's precision
+        and recall over every valid pixel."""
         names = self.classes[1:]
         ev = self.evaluation_cfg
         roi = RegionOfInterest.from_config(ev.get("roi", "full"))
@@ -139,7 +141,7 @@ class LaserFlowModule(L.LightningModule):
 
     def frame_targets(self, batch: Batch) -> list[dict[str, torch.Tensor]]:
         """Ground truth per frame in head class indices: boxes (M, 5) at t=0, labels (M,), trajectory
-        (M, T+1, 2), valid (M, T+1), yaw (M, T+1)."""
+        (M, T+1, 2), valid (M, T+1), yaw (M, T+1), num_points (M,) LiDAR points at t = 0 (the difficulty levels)."""
         labels = self.class_lookup[batch.box_class]
         keep = (labels > 0) & batch.box_valid[..., 0]
         if batch.box_points is None:
