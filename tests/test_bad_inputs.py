@@ -660,6 +660,12 @@ def test_a_trained_run_loads_safely_and_refuses_damaged_or_mismatched_checkpoint
     assert "weights do not fit the model" in line
     line = cli(["predict", *TINY_RUN, f"ckpt_path={last}", "output=p.txt"]).one_line_error()
     assert "name the file *.mcap" in line
+    line = cli(["predict", *TINY_RUN, f"ckpt_path={last}", "input=nowhere.mcap", "output=p.mcap"]).one_line_error()
+    assert "'nowhere.mcap' is neither a split" in line
+    broken = tmp_path / "broken.mcap"
+    broken.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 64)
+    line = cli(["predict", *TINY_RUN, f"ckpt_path={last}", f"input={broken}", "output=p.mcap"]).one_line_error()
+    assert str(broken) in line and not (tmp_path / "p.mcap").exists()
     assert torch.load(last, weights_only=True)["global_step"] == 4  # untouched by the failed commands
 
     # no data on the command line: the checkpoint's (tiny) dataset is evaluated, and the log says so
@@ -860,3 +866,22 @@ def test_the_non_finite_loss_counter_survives_a_resume(tmp_path):
     resumed = Counting()
     trainer(6).fit(resumed, ckpt_path=str(tmp_path / "checkpoints" / LAST), weights_only=True)
     assert resumed.skipped_steps == 6  # 4 restored + 2 new, not 2
+
+
+def test_an_error_in_a_loader_worker_keeps_its_class_and_one_line(tmp_path):
+    from torch.utils.data import DataLoader
+
+    from lfplatform.data.datamodule import DataConfigError, SampleCollator, SceneSampleDataset
+    from lfplatform.data.mcap_io import read_scene
+    from lfplatform.data.samples import SampleBuilder
+    from test_samples import SENSOR, make_scene
+
+    paths = [_write(tmp_path, "val", f"{i}.mcap", make_scene("same")) for i in range(2)]
+    builder = SampleBuilder(SENSOR, num_sweeps=3, future_steps=2, future_interval=0.3)
+    dataset = SceneSampleDataset(paths, read_scene, builder, num_sweeps=lambda path: 12)
+    loader = DataLoader(dataset, batch_size=len(dataset), num_workers=1, collate_fn=SampleCollator(builder))
+    with pytest.raises(DataConfigError) as caught:
+        next(iter(loader))
+    assert "Original Traceback" in str(caught.value)  # what torch hands back from the worker
+    line = one_line(str(caught.value))
+    assert "\n" not in line and line.startswith(str(paths[0])) and "both hold scene 'same'" in line
