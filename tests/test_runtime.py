@@ -117,3 +117,19 @@ def test_configure_network_sets_threads_and_format():
         assert memory_format_of(network) == torch.contiguous_format
     finally:
         torch.set_num_threads(previous)
+
+
+@pytest.mark.parametrize(
+    ("environment", "expected"),
+    [({}, "PASSIVE"), ({"LFPLATFORM_OMP_PASSIVE": "0"}, "unset"), ({"OMP_WAIT_POLICY": "ACTIVE"}, "ACTIVE")],
+)
+def test_importing_lfplatform_makes_openmp_threads_sleep_unless_told_otherwise(environment, expected):
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "LFPLATFORM_OMP_PASSIVE")}
+    code = "import os, lfplatform; print(os.environ.get('OMP_WAIT_POLICY', 'unset'), lfplatform.OMP_WAIT_POLICY_SET)"
+    done = subprocess.run([sys.executable, "-c", code], env={**env, **environment}, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == [expected, str(expected == "PASSIVE" and not environment)]

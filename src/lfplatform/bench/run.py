@@ -138,10 +138,11 @@ def build_parser() -> argparse.ArgumentParser:
         f"turn, and the median is reported (default: {FULL_DEFAULTS['train_rounds']}, --quick: "
         f"{QUICK_DEFAULTS['train_rounds']})")
     add("--train-variants", default="current,levers_off,baseline",
-        help="training variants, from %s: current (this checkout as configured), levers_off (this checkout with "
-             "the speed levers switched off: %s), baseline (the checkout given by --baseline), compile "
-             "(trainer.runtime.compile=true) (default: current,levers_off,baseline)" % (", ".join(TRAIN_VARIANTS),
-                                                                                         " ".join(LEVERS_OFF)))
+        help="training variants besides current (this checkout as configured), from: levers_off (the speed "
+             "levers off: %s and LFPLATFORM_OMP_PASSIVE=0), nhwc_off (only the first), spinning_omp (only the "
+             "second), one_thread (trainer.runtime.intra_op_threads=1), loader_nice (trainer.runtime.loader_nice=10), "
+             "compile (trainer.runtime.compile=true), baseline (the checkout given by --baseline) "
+             "(default: current,levers_off,baseline)" % " ".join(LEVERS_OFF))
     add("--baseline", default=None,
         help="another checkout of lfplatform (e.g. `git worktree add /tmp/lf-old <commit>`) whose training "
              "throughput is measured in turn with this one's, each run in its own process")
@@ -667,9 +668,21 @@ def _loader_throughput(data_config: dict[str, Any], settings: BenchSettings) -> 
     return samples / seconds, first, datamodule
 
 
-# The in-tree switch back to the code paths before the speed work (issue 14): NCHW convolutions.
+# The in-tree switch back to the code paths before the speed work (issue 14): NCHW convolutions and OpenMP's
+# own wait policy (lfplatform/__init__.py sets OMP_WAIT_POLICY=PASSIVE otherwise).
 LEVERS_OFF = ("trainer.runtime.channels_last=false",)
-TRAIN_VARIANTS = ("current", "levers_off", "baseline", "compile")
+LEVERS_OFF_ENV = {"LFPLATFORM_OMP_PASSIVE": "0"}
+# name -> (Hydra overrides, environment) of the variants run on this checkout
+TREE_VARIANTS: dict[str, tuple[tuple[str, ...], dict[str, str]]] = {
+    "current": ((), {}),
+    "levers_off": (LEVERS_OFF, LEVERS_OFF_ENV),
+    "one_thread": (("trainer.runtime.intra_op_threads=1",), {}),
+    "spinning_omp": ((), LEVERS_OFF_ENV),
+    "nhwc_off": (LEVERS_OFF, {}),
+    "loader_nice": (("trainer.runtime.loader_nice=10",), {}),
+    "compile": (("trainer.runtime.compile=true",), {}),
+}
+TRAIN_VARIANTS = (*TREE_VARIANTS, "baseline")
 
 
 def _data_overrides(settings: BenchSettings) -> list[str]:
@@ -685,7 +698,8 @@ def _data_overrides(settings: BenchSettings) -> list[str]:
     return overrides
 
 
-def run_train_probe(tree: Path, settings: BenchSettings, overrides: Sequence[str], out: Path) -> dict[str, Any]:
+def run_train_probe(tree: Path, settings: BenchSettings, overrides: Sequence[str], out: Path,
+                    env: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Training throughput of the source tree ``tree`` (:mod:`lfplatform.bench.train_probe`), in a fresh process."""
     import subprocess
 
@@ -697,7 +711,12 @@ def run_train_probe(tree: Path, settings: BenchSettings, overrides: Sequence[str
     ]  # fmt: skip
     for override in [*_data_overrides(settings), *overrides]:
         command += ["--override", override]
-    completed = subprocess.run(command, capture_output=True, text=True)
+    import lfplatform
+
+    base = dict(os.environ)
+    if lfplatform.OMP_WAIT_POLICY_SET:  # set by this process's import of lfplatform: the child decides anew
+        base.pop("OMP_WAIT_POLICY", None)
+    completed = subprocess.run(command, capture_output=True, text=True, env={**base, **(env or {})})
     if completed.returncode != 0:
         tail = (completed.stderr or completed.stdout).strip().splitlines()[-1:] or ["no output"]
         raise RuntimeError(f"training probe of {tree} failed ({completed.returncode}): {tail[0]}")
@@ -735,23 +754,22 @@ def training_section(settings: BenchSettings, log: Callable[[str], None]) -> dic
     step_flops = _train_step_flops(datamodule, first_batch, settings)
 
     this_tree = Path(__file__).resolve().parents[3]
-    variants: dict[str, tuple[Path, tuple[str, ...]]] = {"current": (this_tree, ())}
-    if "levers_off" in settings.train_variants:
-        variants["levers_off"] = (this_tree, LEVERS_OFF)
-    if settings.baseline is not None and "baseline" in settings.train_variants:
-        variants["baseline"] = (settings.baseline, ())
-    if "compile" in settings.train_variants:
-        variants["compile"] = (this_tree, ("trainer.runtime.compile=true",))
+    variants: dict[str, tuple[Path, tuple[str, ...], dict[str, str]]] = {"current": (this_tree, (), {})}
+    for name in settings.train_variants:
+        if name in TREE_VARIANTS:
+            variants[name] = (this_tree, *TREE_VARIANTS[name])
+        elif name == "baseline" and settings.baseline is not None:
+            variants[name] = (settings.baseline, (), {})
     runs: dict[str, list[dict[str, Any]]] = {name: [] for name in variants}
     errors: dict[str, str] = {}
     with tempfile.TemporaryDirectory(prefix="lfbench-probe-") as folder:
         for round_index in range(settings.train_rounds):  # interleaved: every round runs every variant once
-            for name, (tree, overrides) in variants.items():
+            for name, (tree, overrides, env) in variants.items():
                 if name in errors:
                     continue
                 log(f"training: round {round_index + 1}/{settings.train_rounds}, {name} ({tree})")
                 try:
-                    runs[name].append(run_train_probe(tree, settings, overrides, Path(folder) / f"{name}.json"))
+                    runs[name].append(run_train_probe(tree, settings, overrides, Path(folder) / f"{name}.json", env))
                 except RuntimeError as error:  # e.g. torch.compile without a working compiler: a result, not a crash
                     errors[name] = str(error)
     rows = {}
@@ -759,12 +777,13 @@ def training_section(settings: BenchSettings, log: Callable[[str], None]) -> dic
         if not results:
             continue
         per_round = [r["samples_per_s"] for r in results]
-        tree, overrides = variants[name]
+        tree, overrides, env = variants[name]
         rows[name] = {
-            "tree": str(tree), "overrides": list(overrides), "samples_per_s": statistics.median(per_round),
+            "tree": str(tree), "overrides": list(overrides), "env": env, "samples_per_s": statistics.median(per_round),
             "per_round_samples_per_s": per_round, "seconds_per_step": statistics.median(r["seconds_per_step"]
                                                                                       for r in results),
             "torch_threads": results[0]["torch_threads"], "runtime": results[0]["runtime"],
+            "omp_wait_policy": results[0].get("omp_wait_policy"),
         }  # fmt: skip
     current = rows["current"]["samples_per_s"]
     for name, row in rows.items():  # current / variant, per round (the rounds ran back to back)
@@ -1067,9 +1086,13 @@ def _streaming_markdown(streaming: Mapping[str, Any]) -> list[str]:
 
 VARIANT_LABELS = {
     "current": "this checkout, as configured",
-    "levers_off": "this checkout, speed levers off (%s)" % " ".join(LEVERS_OFF),
-    "baseline": "baseline checkout",
+    "levers_off": "this checkout, speed levers off (%s, LFPLATFORM_OMP_PASSIVE=0)" % " ".join(LEVERS_OFF),
+    "nhwc_off": "this checkout, %s" % " ".join(LEVERS_OFF),
+    "spinning_omp": "this checkout, LFPLATFORM_OMP_PASSIVE=0 (OpenMP's default wait policy)",
+    "one_thread": "this checkout, trainer.runtime.intra_op_threads=1",
+    "loader_nice": "this checkout, trainer.runtime.loader_nice=10",
     "compile": "this checkout, trainer.runtime.compile=true",
+    "baseline": "baseline checkout",
 }
 
 

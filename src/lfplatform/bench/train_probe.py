@@ -54,13 +54,14 @@ def main(argv: list[str]) -> int:
     for name in [m for m in sys.modules if m == "lfplatform" or m.startswith("lfplatform.")]:
         del sys.modules[name]  # a parent process's lfplatform must not shadow the tree's
 
+    import lfplatform  # first, as in the CLI: it may set environment variables that torch reads when loaded
+
     import lightning as L
     import torch
     from hydra import compose, initialize_config_dir
     from lightning.pytorch.loggers import CSVLogger
     from omegaconf import OmegaConf
 
-    import lfplatform
     from lfplatform.curriculum.callback import AlphaAnnealing
     from lfplatform.training import commands
 
@@ -118,6 +119,7 @@ def main(argv: list[str]) -> int:
         "num_workers": int(cfg.data.num_workers),
         "runtime": OmegaConf.to_container(cfg.trainer.runtime, resolve=True) if "runtime" in cfg.trainer else None,
         "overrides": list(args.override),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
         "pid": os.getpid(),
     }
     Path(args.out).write_text(json.dumps(result, indent=1))
