@@ -885,3 +885,39 @@ def test_an_error_in_a_loader_worker_keeps_its_class_and_one_line(tmp_path):
     assert "Original Traceback" in str(caught.value)  # what torch hands back from the worker
     line = one_line(str(caught.value))
     assert "\n" not in line and line.startswith(str(paths[0])) and "both hold scene 'same'" in line
+
+
+@pytest.mark.slow
+def test_data_generate_killed_with_sigkill_then_rerun(tmp_path, dataset_cache):
+    import signal
+    import subprocess
+    import time
+
+    from conftest import LFPLATFORM
+
+    out = tmp_path / "gen"
+    args = ["data", "generate", "data.source.num_scenes.train=30", "data.source.num_scenes.val=1",
+            "data.source.num_scenes.test=1", "data.source.sim.num_sweeps=4", "data.source.workers=1", f"out={out}"]
+    env = {**os.environ, "WANDB_MODE": "disabled", "LFPLATFORM_CACHE": str(dataset_cache)}
+    env.pop("LFPLATFORM_COMMAND", None)
+    process = subprocess.Popen([LFPLATFORM, *args], cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and len(list((out / "train").glob("*.mcap"))) < 2:
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    written = len(list((out / "train").glob("*.mcap")))
+    assert 2 <= written < 30 and not (out / "train" / "manifest.json").exists()
+
+    other = run_cli([*args, "data.source.seed=5"], tmp_path, dataset_cache)
+    assert other.returncode == 2 and "other options" in other.stderr.strip().splitlines()[-1]
+    assert len(list((out / "train").glob("*.mcap"))) == written  # nothing mixed in
+    again = run_cli(args, tmp_path, dataset_cache)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert f"{32 - written} of 32 scenes simulated" in again.stdout
+    assert len(list(out.rglob("*.mcap"))) == 32 and not list(out.rglob(".*.partial"))
+    from lfplatform.data.mcap_io import read_scene
+
+    for path in sorted(out.rglob("*.mcap")):
+        assert len(read_scene(path).sweeps) == 4
