@@ -921,3 +921,35 @@ def test_data_generate_killed_with_sigkill_then_rerun(tmp_path, dataset_cache):
 
     for path in sorted(out.rglob("*.mcap")):
         assert len(read_scene(path).sweeps) == 4
+
+
+@pytest.mark.slow
+def test_fit_killed_with_sigkill_resumes_from_its_latest_validation(tmp_path, dataset_cache):
+    import signal
+    import subprocess
+    import time
+
+    from conftest import LFPLATFORM
+
+    args = ["fit", *TINY_RUN, "trainer.max_steps=400", "trainer.val_check_interval=2", "trainer.limit_val_batches=1",
+            "run_name=killed"]
+    env = {**os.environ, "WANDB_MODE": "disabled", "LFPLATFORM_CACHE": str(dataset_cache)}
+    env.pop("LFPLATFORM_COMMAND", None)
+    last = tmp_path / "outputs" / "killed" / "checkpoints" / "last.ckpt"
+    process = subprocess.Popen([LFPLATFORM, *args], cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    deadline, step = time.monotonic() + 400, -1
+    while time.monotonic() < deadline and step < 6 and process.poll() is None:
+        if last.is_file():
+            step = torch.load(last, weights_only=True)["global_step"]  # whole at every moment (renamed into place)
+        time.sleep(0.2)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    saved = torch.load(last, weights_only=True)["global_step"]
+    assert saved >= 6 and saved % 2 == 0  # a validation step: rewritten at each one, whatever val/loss did
+    resumed = run_cli(["fit", *TINY_RUN, "ckpt_path=last", f"trainer.max_steps={saved + 2}",
+                       "trainer.val_check_interval=2", "run_name=resumed"], tmp_path, dataset_cache)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    assert str(last) in resumed.stdout + resumed.stderr  # resumed from the killed run
+    final = tmp_path / "outputs" / "resumed" / "checkpoints" / "last.ckpt"
+    assert torch.load(final, weights_only=True)["global_step"] == saved + 2
