@@ -950,6 +950,6 @@ def test_fit_killed_with_sigkill_resumes_from_its_latest_validation(tmp_path, da
     resumed = run_cli(["fit", *TINY_RUN, "ckpt_path=last", f"trainer.max_steps={saved + 2}",
                        "trainer.val_check_interval=2", "run_name=resumed"], tmp_path, dataset_cache)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
-    assert str(last) in resumed.stdout + resumed.stderr  # resumed from the killed run
+    assert "resuming from outputs/killed/checkpoints/last.ckpt" in resumed.stdout + resumed.stderr
     final = tmp_path / "outputs" / "resumed" / "checkpoints" / "last.ckpt"
     assert torch.load(final, weights_only=True)["global_step"] == saved + 2

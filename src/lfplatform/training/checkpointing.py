@@ -28,7 +28,9 @@ def save_last_checkpoint(trainer: L.Trainer, dirpath: str | os.PathLike) -> Path
     """Write the trainer's full state to ``dirpath/last.ckpt`` atomically; call it on every rank (DDP)."""
     target = Path(dirpath) / LAST
     temporary = target.with_name(f".{LAST}.partial")
-    trainer.save_checkpoint(str(temporary))  # every rank calls it; rank 0 writes, then all meet at a barrier
+    # every rank calls it; rank 0 writes, then all meet at a barrier. The full training state (optimiser, loops):
+    # weights_only=False here is about what is saved, not how it is read (always weights_only=True).
+    trainer.save_checkpoint(str(temporary), weights_only=False)
     if trainer.is_global_zero:
         with open(temporary, "rb") as stream:
             os.fsync(stream.fileno())
