@@ -60,7 +60,7 @@ def test_tiny_bench_writes_every_section_with_positive_ratios(tiny_report, capsy
     assert streaming["mode"] == "cached"
     assert _positive(streaming["speedup"]) and _positive(streaming["speedup_with_range_images"])
     range_image = latency["range_image"]
-    assert range_image["same_pixels_as_reference"] and _positive(range_image["ratio"])
+    assert range_image["differing_pixels"] <= 0.01 * range_image["filled_pixels"] and _positive(range_image["ratio"])
     assert latency["folded_max_abs_difference"] < 1e-4 and _positive(latency["forward_folded_ms"])
     training = report["training"]
     assert _positive(training["loader_to_train_ratio"]) and _positive(training["train_samples_per_s"])

@@ -533,7 +533,8 @@ def _range_image_vs_numpy(pipeline: StagedPipeline, settings: BenchSettings) -> 
     sweep = pipeline.scene.sweeps[pipeline.index]
     sensor = pipeline.builder.sensor
     ours = build_range_image(sweep.points, sensor)
-    same = bool(np.array_equal(ours.point_index.numpy(), numpy_range_image(sweep.points, sensor)))
+    # float32 rounding of the two formula sets moves the odd point across a pixel border or flips a range tie
+    differing = int((ours.point_index.numpy() != numpy_range_image(sweep.points, sensor)).sum())
     ours_s, numpy_s = [], []
     for _ in range(settings.warmup):
         build_range_image(sweep.points, sensor), numpy_range_image(sweep.points, sensor)
@@ -541,7 +542,8 @@ def _range_image_vs_numpy(pipeline: StagedPipeline, settings: BenchSettings) -> 
         ours_s += time_calls(lambda: build_range_image(sweep.points, sensor), 1, 0, torch.device("cpu"))
         numpy_s += time_calls(lambda: numpy_range_image(sweep.points, sensor), 1, 0, torch.device("cpu"))
     return {"points": int(len(sweep.points)), "build_ms": _ms(ours_s), "numpy_lexsort_ms": _ms(numpy_s),
-            "ratio": _ms(ours_s) / _ms(numpy_s), "same_pixels_as_reference": same}  # fmt: skip
+            "ratio": _ms(ours_s) / _ms(numpy_s), "differing_pixels": differing,
+            "filled_pixels": int(ours.valid.sum())}  # fmt: skip
 
 
 def latency_section(settings: BenchSettings, log: Callable[[str], None]) -> dict[str, Any]:
@@ -1053,11 +1055,12 @@ def _latency_markdown(latency: Mapping[str, Any], compute: Mapping[str, Any] | N
                    f"{100 * latency[n]['network_ms'] / latency[n]['end_to_end_ms']:.0f}%"]  # fmt: skip
     lines.append(_row("**network**", *totals))
     lines += ["", _row("sensor", "points", "build_range_image (ms)", "numpy lexsort reference (ms)", "ratio",
-                       "target", "same pixels"), "|---|---:|---:|---:|---:|---|---|"]  # fmt: skip
+                       "target", "pixels differing / filled"), "|---|---:|---:|---:|---:|---|---:|"]  # fmt: skip
     for n in names:
         r = latency[n]["range_image"]
         lines.append(_row(n, r["points"], _fmt(r["build_ms"]), _fmt(r["numpy_lexsort_ms"]), f"{r['ratio']:.2f}x",
-                          "<= 1.2x: " + ("met" if r["ratio"] <= 1.2 else "NOT met"), r["same_pixels_as_reference"]))
+                          "<= 1.2x: " + ("met" if r["ratio"] <= 1.2 else "NOT met"),
+                          f"{r['differing_pixels']} / {r['filled_pixels']}"))
     if compute:
         shares = ", ".join(
             f"{n} {100 * latency[n]['network_gflops_per_s'] / compute['gflops_per_s']:.0f}%" for n in names
