@@ -43,7 +43,7 @@ def make_frames(seed: int = 0):
             "frame_id": f"scene/{index}",
         })
         targets.append({"boxes": boxes, "labels": torch.ones(count, dtype=torch.int64), "trajectory": gt_trajectory,
-                        "valid": valid})
+                        "valid": valid, "yaw": yaw.unsqueeze(1).expand(-1, STEPS)})
     return preds, targets
 
 
