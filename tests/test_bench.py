@@ -166,3 +166,15 @@ def test_markdown_renders_cuda_variants_and_skipped_bev_rows(tiny_report):
     text = to_markdown(report)
     assert "| 8x128 | 4.0 | 2.5 | BackendCompilerFailed: no triton | - |" in text
     assert "skipped (needs about 9.9 GiB" in text and "Device: NVIDIA H100." in text
+
+
+@pytest.mark.slow
+def test_fit_section_times_two_real_fits_and_the_probe_beside_them(tmp_path):
+    """Section fit: `lfplatform fit` at two step counts in fresh processes, the training probe before and after."""
+    out = tmp_path / "bench"
+    argv = TINY + ["--sections", "fit", "--fit-steps", "1,3", "--out", str(out)]
+    assert main(argv) == 0
+    fit = json.loads((out / "bench.json").read_text())["fit"]
+    assert fit["steps"] == [1, 3] and fit["seconds"][1] > 0 and fit["seconds"][0] > 0
+    assert math.isfinite(fit["probe_over_fit"]) and all(_positive(v) for v in fit["probe_samples_per_s"])
+    assert "End to end: `lfplatform fit`" in (out / "bench.md").read_text()

@@ -845,15 +845,23 @@ def _timed_fit(steps: int, settings: BenchSettings, folder: Path) -> float:
 
 def fit_section(settings: BenchSettings, log: Callable[[str], None]) -> dict[str, Any]:
     """``lfplatform fit`` itself at two step counts; samples/s from the difference (start-up and the final
-    validation cancel). The number the training section's probe is checked against."""
+    validation cancel). The training probe of this checkout runs right before and right after, so that the
+    two figures it is checked against see the same load."""
     low, high = settings.fit_steps
+    this_tree = Path(__file__).resolve().parents[3]
     with tempfile.TemporaryDirectory(prefix="lfbench-fit-") as folder:
+        log("fit: training probe before the fits")
+        before = run_train_probe(this_tree, settings, (), Path(folder) / "before.json")["samples_per_s"]
         log(f"fit: lfplatform fit at {low} and {high} steps")
         seconds = {low: _timed_fit(low, settings, Path(folder)), high: _timed_fit(high, settings, Path(folder))}
+        log("fit: training probe after the fits")
+        after = run_train_probe(this_tree, settings, (), Path(folder) / "after.json")["samples_per_s"]
     batch_size = int(compose_config().data.batch_size)
     samples_per_s = (high - low) * batch_size / (seconds[high] - seconds[low])
+    probe = statistics.mean([before, after])
     return {"steps": [low, high], "seconds": [seconds[low], seconds[high]], "batch_size": batch_size,
-            "samples_per_s": samples_per_s}  # fmt: skip
+            "samples_per_s": samples_per_s, "probe_samples_per_s": [before, after],
+            "probe_over_fit": probe / samples_per_s}  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------------ compute
@@ -1145,17 +1153,18 @@ def _training_markdown(training: Mapping[str, Any]) -> list[str]:
 
 def _fit_markdown(fit: Mapping[str, Any], training: Mapping[str, Any] | None) -> list[str]:
     low, high = fit["steps"]
+    before, after = fit["probe_samples_per_s"]
     lines = [
         "## End to end: `lfplatform fit`",
         "",
         f"`lfplatform fit trainer.max_steps={low}` took {_fmt(fit['seconds'][0])} s and `max_steps={high}` "
-        f"{_fmt(fit['seconds'][1])} s: {_fmt(fit['samples_per_s'], 2)} samples/s over the {high - low} steps in "
-        f"between (batch {fit['batch_size']}; start-up and the final validation cancel).",
+        f"{_fmt(fit['seconds'][1])} s: **{_fmt(fit['samples_per_s'], 2)} samples/s** over the {high - low} steps in "
+        f"between (batch {fit['batch_size']}; start-up and the final validation cancel). The training probe "
+        f"(the training section's `current` variant) right before and after: {_fmt(before, 2)} and "
+        f"{_fmt(after, 2)} samples/s, their mean {fit['probe_over_fit']:.2f}x the fit figure.",
     ]
     if training:
-        ratio = training["train_samples_per_s"] / fit["samples_per_s"]
-        lines[-1] += f" The training section's current variant: {_fmt(training['train_samples_per_s'], 2)} " \
-                     f"samples/s ({ratio:.2f}x of it)."
+        lines[-1] += f" The training section's own figure: {_fmt(training['train_samples_per_s'], 2)} samples/s."
     return lines + [""]
 
 
