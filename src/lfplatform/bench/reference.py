@@ -24,6 +24,7 @@ def numpy_pixels(points: np.ndarray, sensor: SensorSpec) -> tuple[np.ndarray, np
     ascending = np.deg2rad(np.asarray(sensor.elevations_deg, dtype=np.float32))[::-1]
     midpoints = np.float32(0.5) * (ascending[1:] + ascending[:-1])
     rows = sensor.height - 1 - np.searchsorted(midpoints, elevation, side="left")
+    azimuth = np.where(np.isfinite(azimuth), azimuth, np.float32(0.0))  # non-finite points are dropped below
     cols = np.floor((np.float32(np.pi) - azimuth) / np.float32(2.0 * np.pi) * sensor.width).astype(np.int64)
     cols = np.remainder(cols, sensor.width)
     kept = np.isfinite(xyzi).all(axis=1) & (distance >= sensor.min_range) & (distance <= sensor.max_range)
