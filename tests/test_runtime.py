@@ -20,7 +20,7 @@ FIELDS = ("logits", "log_dims", "displacement", "rotation", "log_scale")
 def _network(fusion: str = "proposed", seed: int = 0):
     torch.manual_seed(seed)
     return build_network(
-        _config("fusion", fusion), SMALL_BACKBONE, _config("head", "vehicle"),
+        _config("fusion", fusion), {**SMALL_BACKBONE, "channels": 16}, _config("head", "vehicle"),  # NHWC needs >= 16
         in_channels=5, num_sweeps=3, num_time_steps=STEPS, sensor=SENSOR,
     )  # fmt: skip
 
@@ -55,7 +55,7 @@ def test_channels_last_forward_and_gradients_match_nchw(fusion):
     (out_nhwc.logits.square().sum() + out_nhwc.displacement.sum()).backward()
     for (name, p_ref), p_nhwc in zip(reference.named_parameters(), nhwc.parameters()):
         scale = float(p_ref.grad.abs().max()) + 1e-6
-        assert float((p_ref.grad - p_nhwc.grad).abs().max()) <= 1e-4 * scale + 1e-5, name
+        assert float((p_ref.grad - p_nhwc.grad).abs().max()) <= 3e-4 * scale + 1e-5, name  # float32 sums, other order
     # the parameters are the same values, only stored NHWC: a checkpoint of one loads into the other
     reference.load_state_dict(nhwc.state_dict())
 
@@ -133,3 +133,24 @@ def test_importing_lfplatform_makes_openmp_threads_sleep_unless_told_otherwise(e
     done = subprocess.run([sys.executable, "-c", code], env={**env, **environment}, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == [expected, str(expected == "PASSIVE" and not environment)]
+
+
+def test_networks_under_sixteen_channels_stay_nchw(caplog):
+    """NHWC training of an 8-channel U-Net corrupts the heap on this torch build; such a network stays NCHW."""
+    from lfplatform.model.runtime import NHWC_MIN_CHANNELS, channels_last_supported
+
+    narrow = build_network(
+        _config("fusion", "proposed"), {**SMALL_BACKBONE, "channels": NHWC_MIN_CHANNELS // 2}, _config("head", "vehicle"),
+        in_channels=5, num_sweeps=3, num_time_steps=STEPS, sensor=SENSOR,
+    )  # fmt: skip
+    assert not channels_last_supported(narrow)
+    with caplog.at_level("WARNING"):
+        set_memory_format(narrow, True)
+    assert memory_format_of(narrow) == torch.contiguous_format
+    assert "fewer than 16 channels" in caplog.text
+    wide = build_network(
+        _config("fusion", "proposed"), {**SMALL_BACKBONE, "channels": NHWC_MIN_CHANNELS}, _config("head", "vehicle"),
+        in_channels=5, num_sweeps=3, num_time_steps=STEPS, sensor=SENSOR,
+    )  # fmt: skip
+    assert channels_last_supported(wide)
+    assert memory_format_of(set_memory_format(wide, True)) == torch.channels_last

@@ -21,6 +21,7 @@ to the model:
 from __future__ import annotations
 
 import dataclasses
+import logging
 from collections.abc import Mapping
 from typing import Any
 
@@ -28,6 +29,8 @@ import torch
 from torch import nn
 
 from lfplatform.model.blocks import NetworkInputError
+
+log = logging.getLogger(__name__)
 
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
@@ -81,8 +84,31 @@ def memory_format_of(network: nn.Module) -> torch.memory_format:
     return torch.contiguous_format
 
 
+# Below this many output channels in a spatial (k > 1) convolution, training NHWC on this CPU build of torch
+# corrupts the heap in the backward pass (a U-Net of 8 or 12 channels with its head: "double free or
+# corruption", 16, 20, 24 and 32 channels train fine), so such networks stay NCHW.
+NHWC_MIN_CHANNELS = 16
+
+
+def channels_last_supported(network: nn.Module) -> bool:
+    """False when a spatial convolution of ``network`` has fewer than NHWC_MIN_CHANNELS output channels."""
+    return all(
+        module.out_channels >= NHWC_MIN_CHANNELS
+        for module in network.modules()
+        if isinstance(module, (nn.Conv2d, nn.ConvTranspose2d)) and max(module.kernel_size) > 1
+    )
+
+
 def set_memory_format(network: nn.Module, channels_last: bool) -> nn.Module:
-    """Store the network's 4-d parameters and buffers NHWC (``channels_last``) or NCHW, in place."""
+    """Store the network's 4-d parameters and buffers NHWC (``channels_last``) or NCHW, in place. A network that
+    :func:`channels_last_supported` rejects stays NCHW, with a warning."""
+    if channels_last and not channels_last_supported(network):
+        log.warning(
+            "trainer.runtime.channels_last: a convolution has fewer than %d channels, for which NHWC training "
+            "crashes on this CPU build of torch; the network runs NCHW (the same results, slower)",
+            NHWC_MIN_CHANNELS,
+        )
+        channels_last = False
     network.to(memory_format=torch.channels_last if channels_last else torch.contiguous_format)
     return network
 
