@@ -83,7 +83,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     series = read_series(args.run / "csv" / "metrics.csv")
     wanted = {name for _, names in PANELS for name in names}
-    plot_curves(series, args.out or args.run / "curves.png", str(args.run))
+    plot_curves(series, args.out or args.run / "curves.png", f"run {args.run.name}")
     if args.json:
         args.json.write_text(json.dumps({k: v for k, v in series.items() if k in wanted}, indent=1))
     return 0
