@@ -8,9 +8,14 @@ from torch import nn
 from lfplatform.curriculum.curricula import Curriculum
 from lfplatform.data.batch import Batch
 from lfplatform.losses.focal import NORMALIZERS, focal_loss
+from lfplatform.errors import UserError
 from lfplatform.losses.laplace import LossInputError
 from lfplatform.losses.trajectory import OBJECT_WEIGHTS, trajectory_loss
 from lfplatform.model.outputs import HeadOutput
+
+
+class LossConfigError(UserError, LossInputError):
+    """A ``model.loss`` value the objective cannot use (one line, exit 2 from the CLI)."""
 
 
 class LaserFlowLoss(nn.Module):
@@ -43,18 +48,18 @@ class LaserFlowLoss(nn.Module):
     ) -> None:
         super().__init__()
         if lambda_reg < 0:
-            raise LossInputError(f"LaserFlowLoss: lambda_reg must be >= 0, got {lambda_reg}")
+            raise LossConfigError(f"model.loss.lambda_reg must be >= 0, got {lambda_reg}")
         if gamma < 0:
-            raise LossInputError(f"LaserFlowLoss: gamma must be >= 0, got {gamma}")
+            raise LossConfigError(f"model.loss.gamma must be >= 0, got {gamma}")
         self.lambda_reg = float(lambda_reg)
         self.gamma = float(gamma)
         self.uncertainty = bool(uncertainty)
         if cls_normalizer not in NORMALIZERS:
-            raise LossInputError(f"model.loss.cls_normalizer must be one of {', '.join(NORMALIZERS)}, got {cls_normalizer!r}")
+            raise LossConfigError(f"model.loss.cls_normalizer must be one of {', '.join(NORMALIZERS)}, got {cls_normalizer!r}")
         if object_weight not in OBJECT_WEIGHTS:
-            raise LossInputError(f"model.loss.object_weight must be one of {', '.join(OBJECT_WEIGHTS)}, got {object_weight!r}")
+            raise LossConfigError(f"model.loss.object_weight must be one of {', '.join(OBJECT_WEIGHTS)}, got {object_weight!r}")
         if int(object_weight_cap) < 1:
-            raise LossInputError(f"model.loss.object_weight_cap must be >= 1 point, got {object_weight_cap}")
+            raise LossConfigError(f"model.loss.object_weight_cap must be >= 1 point, got {object_weight_cap}")
         self.cls_normalizer = cls_normalizer
         self.object_weight, self.object_weight_cap = object_weight, int(object_weight_cap)
 
