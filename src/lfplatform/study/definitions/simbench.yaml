@@ -1,7 +1,8 @@
 # The paper's ablations (Tables III and IV), its multi-class table (Table V) and calibration figure on the CPU
 # benchmark data=simbench (version 2), with the CPU recipe (model/loss=cpu): 8 trained models x 3 seeds.
-# The per-row budget comes from the proposed model's validation learning curve (docs/results.md, "Training
-# recipe"): 900 steps of batch 4, about 20 minutes per row on 2 quiet cores, about 8 hours for the study.
+# Per-row budget: 900 steps of batch 4, the length of the recipe's first learning-curve run (docs/results.md,
+# "Training recipe"); that run had not plateaued, so revise it from a longer curve before trusting the study.
+# Estimated (not yet measured on a quiet machine): about 20 minutes per row, about 8 hours for 24 rows.
 #   lfplatform ablate --background            (resumable: rerun the same command to continue)
 name: simbench
 seeds: [0, 1, 2]
