@@ -29,6 +29,14 @@ def time_indices(times: Sequence[float], time_step: float) -> list[int]:
     return indices
 
 
+def _masked_mean(values: torch.Tensor, use: torch.Tensor) -> torch.Tensor:
+    """(K,) float64 mean of (D, K) ``values`` over the rows where ``use`` (D, K) holds; NaN where none does."""
+    weights = use.to(torch.float64)
+    count = weights.sum(0)
+    total = (values.to(torch.float64) * weights).sum(0)
+    return torch.where(count > 0, total / count.clamp_min(1.0), torch.full_like(total, float("nan")))
+
+
 def l2_at_recall(
     scores: torch.Tensor,
     true_positive: torch.Tensor,
@@ -71,19 +79,7 @@ def l2_at_recall(
     threshold = sorted_scores[first]
     selected = scores.to(torch.float64) >= threshold
     recall = true_positive[selected].to(torch.float64).sum() / num_ground_truth
-    use = valid[selected].to(torch.float64)
-    total = (errors[selected].to(torch.float64) * use).sum(0)
-    count = use.sum(0)
-    mean = torch.where(count > 0, total / count.clamp_min(1.0), torch.full_like(total, float("nan")))
-    return mean, recall, threshold
-
-
-def _masked_mean(values: torch.Tensor, use: torch.Tensor) -> torch.Tensor:
-    """(K,) float64 mean of (D, K) ``values`` over the rows where ``use`` (D, K) holds; NaN where none does."""
-    weights = use.to(torch.float64)
-    count = weights.sum(0)
-    total = (values.to(torch.float64) * weights).sum(0)
-    return torch.where(count > 0, total / count.clamp_min(1.0), torch.full_like(total, float("nan")))
+    return _masked_mean(errors[selected], valid[selected].bool()), recall, threshold
 
 
 class ForecastL2AtRecall(FrameMatchedMetric):
@@ -232,18 +228,19 @@ class ForecastL2AtRecall(FrameMatchedMetric):
             selected = states["det_score"][mine].to(torch.float64) >= threshold  # none when threshold is NaN
             use = states["det_l2_valid"][mine].bool() & selected.unsqueeze(1)  # (D, K)
             is_moving = states["det_moving"][mine].bool().unsqueeze(1)
-            subsets = {"": use, "_moving": use & is_moving, "_static": use & ~is_moving}
-            for suffix, subset in subsets.items():
-                values = {
-                    f"l2@{{}}s/zero_motion{suffix}": _masked_mean(states["det_l2_zero"][mine], subset),
-                }
-                if suffix:
-                    values[f"l2@{{}}s/{suffix[1:]}"] = _masked_mean(states["det_l2"][mine], subset)
-                    values[f"displacement@{{}}s/{suffix[1:]}_pred"] = _masked_mean(states["det_disp_pred"][mine], subset)
-                    values[f"displacement@{{}}s/{suffix[1:]}_true"] = _masked_mean(states["det_disp_true"][mine], subset)
-                for pattern, per_time in values.items():
-                    for position, time in enumerate(self.times):
-                        results[f"{name}/" + pattern.format(time)] = per_time[position]
+            moving, static = use & is_moving, use & ~is_moving
+            rows = [("l2@{}s/zero_motion", "l2_zero", use)]
+            for subset, mask in (("moving", moving), ("static", static)):
+                rows += [
+                    (f"l2@{{}}s/{subset}", "l2", mask),
+                    (f"l2@{{}}s/zero_motion_{subset}", "l2_zero", mask),
+                    (f"displacement@{{}}s/{subset}_pred", "disp_pred", mask),
+                    (f"displacement@{{}}s/{subset}_true", "disp_true", mask),
+                ]
+            for pattern, field, mask in rows:
+                per_time = _masked_mean(states[f"det_{field}"][mine], mask)
+                for position, time in enumerate(self.times):
+                    results[f"{name}/" + pattern.format(time)] = per_time[position]
             results[f"{name}/recall"] = recall
             results[f"{name}/score_threshold"] = threshold
         return results
