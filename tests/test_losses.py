@@ -432,3 +432,30 @@ def test_laserflow_loss_recipe_configs_and_their_errors():
         LaserFlowLoss(object_weight="capped", object_weight_cap=0)
     recipe = LaserFlowLoss(lambda_reg=1.0, cls_normalizer="foreground", object_weight="capped")
     assert "cls_normalizer=foreground" in repr(recipe)
+
+
+def test_equalised_mean_gradient_keeps_the_value_and_scale_gradients_and_rescales_the_means():
+    """mean_gradient="equalised": same loss and d/d(log b); the last step's means pushed b_T / b_0 times harder."""
+    pixels = [(0, 0, 1, 0), (0, 0, 2, 0), (0, 1, 5, 1)]
+    gt_scale = torch.tensor([0.05, 0.3, 0.6])
+    results = {}
+    for mode in ("kl", "equalised"):
+        batch, out = _make_case(TRACKS, pixels, scale=0.2)
+        _shift_along_track(out, batch, (0, 1, 5, 1), NUM_STEPS - 1, 1.5, -0.4)  # only the last step errs
+        with torch.no_grad():
+            out.log_scale[:, NUM_STEPS - 1] += math.log(8.0)  # b_T = 8 b_0 on both axes
+        loss, _ = trajectory_loss(out, batch, batch.cls, gt_scale, mean_gradient=mode)
+        loss.backward()
+        results[mode] = (loss.detach(), out.displacement.grad.clone(), out.log_scale.grad.clone())
+    (loss_kl, disp_kl, scale_kl), (loss_eq, disp_eq, scale_eq) = results["kl"], results["equalised"]
+    assert loss_eq.item() == pytest.approx(loss_kl.item(), rel=1e-6)
+    assert torch.allclose(scale_eq, scale_kl, atol=1e-7)
+    last = disp_kl[0, NUM_STEPS - 1, :, 1, 5]
+    assert last.abs().max() > 1e-4
+    assert torch.allclose(disp_eq[0, NUM_STEPS - 1, :, 1, 5], 8.0 * last, rtol=1e-4)
+    with pytest.raises(LossInputError, match="mean_gradient must be one of kl, equalised"):
+        trajectory_loss(out, batch, batch.cls, gt_scale, mean_gradient="l1")
+    from lfplatform.losses import LaserFlowLoss
+
+    with pytest.raises(LossInputError, match="model.loss.mean_gradient must be one of kl, equalised"):
+        LaserFlowLoss(mean_gradient="beta")

@@ -12,3 +12,4 @@ uncertainty: true    # false: the paper's "No Uncertainty" row (mean only, L1 on
 cls_normalizer: foreground
 object_weight: capped
 object_weight_cap: 20
+mean_gradient: kl          # kl | equalised: every step's means pushed as hard as the t = 0 box's (same loss value)

@@ -6,3 +6,4 @@ uncertainty: true    # false: the paper's "No Uncertainty" row (mean only, L1 on
 cls_normalizer: valid
 object_weight: object
 object_weight_cap: 20
+mean_gradient: kl          # the KL as it stands (the means' gradient is 1/b times a factor)

@@ -10,7 +10,7 @@ from lfplatform.data.batch import Batch
 from lfplatform.losses.focal import NORMALIZERS, focal_loss
 from lfplatform.errors import UserError
 from lfplatform.losses.laplace import LossInputError
-from lfplatform.losses.trajectory import OBJECT_WEIGHTS, trajectory_loss
+from lfplatform.losses.trajectory import MEAN_GRADIENTS, OBJECT_WEIGHTS, trajectory_loss
 from lfplatform.model.outputs import HeadOutput
 
 
@@ -32,6 +32,8 @@ class LaserFlowLoss(nn.Module):
             foreground pixel count); see :func:`lfplatform.losses.focal.focal_loss`.
         object_weight, object_weight_cap: per-pixel regression weights, see
             :func:`lfplatform.losses.trajectory.trajectory_loss` ("object" is the paper's per-object average).
+        mean_gradient: "kl" (the paper's) or "equalised" (every step's means pushed as hard as the t = 0
+            box's, same loss value), see :mod:`lfplatform.losses.trajectory`.
 
     The paper's values are ``configs/model/loss/paper.yaml`` (lambda 4, valid, object); the CPU recipe is
     ``configs/model/loss/cpu.yaml``.
@@ -45,6 +47,7 @@ class LaserFlowLoss(nn.Module):
         cls_normalizer: str = "valid",
         object_weight: str = "object",
         object_weight_cap: int = 20,
+        mean_gradient: str = "kl",
     ) -> None:
         super().__init__()
         if lambda_reg < 0:
@@ -60,7 +63,10 @@ class LaserFlowLoss(nn.Module):
             raise LossConfigError(f"model.loss.object_weight must be one of {', '.join(OBJECT_WEIGHTS)}, got {object_weight!r}")
         if int(object_weight_cap) < 1:
             raise LossConfigError(f"model.loss.object_weight_cap must be >= 1 point, got {object_weight_cap}")
+        if mean_gradient not in MEAN_GRADIENTS:
+            raise LossConfigError(f"model.loss.mean_gradient must be one of {', '.join(MEAN_GRADIENTS)}, got {mean_gradient!r}")
         self.cls_normalizer = cls_normalizer
+        self.mean_gradient = mean_gradient
         self.object_weight, self.object_weight_cap = object_weight, int(object_weight_cap)
 
     def forward(
@@ -88,11 +94,13 @@ class LaserFlowLoss(nn.Module):
             uncertainty=self.uncertainty,
             object_weight=self.object_weight,
             object_weight_cap=self.object_weight_cap,
+            mean_gradient=self.mean_gradient,
         )
         return {"total": cls + self.lambda_reg * reg, "cls": cls, "reg": reg, "reg_t": reg_t}
 
     def extra_repr(self) -> str:
         return (
             f"lambda_reg={self.lambda_reg}, gamma={self.gamma}, uncertainty={self.uncertainty}, "
-            f"cls_normalizer={self.cls_normalizer}, object_weight={self.object_weight}, cap={self.object_weight_cap}"
+            f"cls_normalizer={self.cls_normalizer}, object_weight={self.object_weight}, cap={self.object_weight_cap}, "
+            f"mean_gradient={self.mean_gradient}"
         )

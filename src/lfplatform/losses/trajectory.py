@@ -23,6 +23,15 @@ step t = 0..T where the ground truth exists:
   nearly empty objects: ``"capped"`` gives each pixel 1 / max(n, cap), so an object with n >= cap points
   counts once and a sparser one n / cap times; ``"pixel"`` gives every foreground pixel weight 1 (dense objects
   dominate). The loss is normalised by the total weight either way, so its scale does not change.
+- Mean gradient over the horizon. The KL's gradient on a predicted mean is 1 / b times a factor in [0, 1), and
+  the predicted scales grow with the horizon (about 0.3 m at t = 0 against several metres at 3 s while the
+  forecast is still poor), so the late means learn an order of magnitude slower than the t = 0 box, and
+  slower still the worse they are: a wide b is the cheap answer to a large error. ``mean_gradient="kl"`` is
+  the paper's divergence as it stands; ``"equalised"`` scales the gradient on the means of step t by
+  b_t / b_0 (per axis, both detached), so that every step's mean is pushed as hard as the t = 0 box's at the
+  same error. The loss value and the gradients on the scales are the paper's either way (the correction
+  term is zero in value), so the fixed points of both the means and the scales are unchanged; only the
+  steps' relative learning rates differ, as with beta-NLL (Seitzer et al., ICLR 2022).
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ from lfplatform.losses.laplace import LossInputError, laplace_kl_from_log_scales
 from lfplatform.model.outputs import HeadOutput
 
 OBJECT_WEIGHTS = ("object", "capped", "pixel")
+MEAN_GRADIENTS = ("kl", "equalised")
 
 
 def _check_inputs(out: HeadOutput, batch: Batch, cls_target: torch.Tensor, gt_scale: torch.Tensor | None,
@@ -79,6 +89,7 @@ def trajectory_loss(
     uncertainty: bool = True,
     object_weight: str = "object",
     object_weight_cap: int = 20,
+    mean_gradient: str = "kl",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """L_reg over the foreground pixels of a batch.
 
@@ -96,6 +107,8 @@ def trajectory_loss(
         object_weight: per-pixel weight: "object" (1 / n, n the object's foreground pixels: every object
             once), "capped" (1 / max(n, object_weight_cap)) or "pixel" (1).
         object_weight_cap: the cap of "capped", in points (>= 1).
+        mean_gradient: "kl" (the paper's divergence) or "equalised" (the means' gradient of step t scaled by
+            b_t / b_0, same loss value; see the module docstring). Only with ``uncertainty``.
 
     Returns:
         loss: scalar sum_{o,t} w_t v_ot l_ot / sum_{o,t} v_ot, l_ot the object's (pixel-averaged) loss at
@@ -111,6 +124,8 @@ def trajectory_loss(
         raise LossInputError(f"trajectory_loss: object_weight must be one of {', '.join(OBJECT_WEIGHTS)}, got {object_weight!r}")
     if int(object_weight_cap) < 1:
         raise LossInputError(f"trajectory_loss: object_weight_cap must be >= 1 point, got {object_weight_cap}")
+    if mean_gradient not in MEAN_GRADIENTS:
+        raise LossInputError(f"trajectory_loss: mean_gradient must be one of {', '.join(MEAN_GRADIENTS)}, got {mean_gradient!r}")
     if uncertainty and gt_scale is None:
         raise LossInputError("trajectory_loss: uncertainty=True needs gt_scale (T+1,); pass curriculum.gt_scale()")
     num_objects = batch.boxes.shape[1]
@@ -141,9 +156,17 @@ def trajectory_loss(
     error = torch.einsum("ptkij,ptkj->ptki", to_track, pred_corners - gt_corners)  # (P, T+1, 4, 2)
     if uncertainty:
         log_b_gt = torch.log(gt_scale.to(error)).view(1, num_steps, 1, 1)
-        per_dim = laplace_kl_from_log_scales(
-            torch.zeros_like(error), log_b_gt, error, pred["log_scale"].unsqueeze(2)
-        )
+        log_b = pred["log_scale"].unsqueeze(2)  # (P, T+1, 1, 2)
+        zero = torch.zeros_like(error)
+        per_dim = laplace_kl_from_log_scales(zero, log_b_gt, error, log_b)
+        if mean_gradient == "equalised":
+            log_b_fixed = log_b.detach()
+            boost = torch.exp(log_b_fixed - log_b_fixed[:, :1])  # b_t / b_0 per axis
+            # zero in value; its gradient reaches the means only, (b_t / b_0 - 1) times the KL's
+            per_dim = per_dim + (boost - 1.0) * (
+                laplace_kl_from_log_scales(zero, log_b_gt, error, log_b_fixed)
+                - laplace_kl_from_log_scales(zero, log_b_gt, error.detach(), log_b_fixed)
+            )
     else:
         per_dim = torch.abs(error)
     per_point_step = per_dim.mean(dim=(2, 3))  # (P, T+1)
