@@ -128,6 +128,8 @@ CONFIG_CASES = [
      ["model.loss.cls_normalizer must be one of valid, foreground"]),
     ("model.loss.object_weight=points", [*FIT, "model.loss.object_weight=points"],
      ["model.loss.object_weight must be one of object, capped, pixel"]),
+    ("model.loss.mean_gradient=beta", [*FIT, "model.loss.mean_gradient=beta"],
+     ["model.loss.mean_gradient must be one of kl, equalised"]),
     ("model/loss=nope", [*FIT, "model/loss=nope"], ["model/loss/nope", "cpu"]),
     ("evaluation.headline_level=LEVEL_3", [*FIT, "evaluation.headline_level=LEVEL_3"],
      ["evaluation.headline_level must name one of evaluation.levels"]),
