@@ -455,6 +455,22 @@ def test_equalised_mean_gradient_keeps_the_value_and_scale_gradients_and_rescale
     assert torch.allclose(disp_eq[0, NUM_STEPS - 1, :, 1, 5], 8.0 * last, rtol=1e-4)
     with pytest.raises(LossInputError, match="mean_gradient must be one of kl, equalised"):
         trajectory_loss(out, batch, batch.cls, gt_scale, mean_gradient="l1")
+
+    # A t = 0 offset errs at every step: the t = 0 outputs keep the KL's gradient, the motion gets more.
+    grads = {}
+    for mode in ("kl", "equalised"):
+        batch, out = _make_case(TRACKS, pixels, scale=0.2)
+        _shift_along_track(out, batch, (0, 1, 5, 1), 0, 0.7, 0.3)
+        with torch.no_grad():
+            out.log_scale[:, 1:] += math.log(4.0)
+        trajectory_loss(out, batch, batch.cls, gt_scale, mean_gradient=mode)[0].backward()
+        grads[mode] = (out.displacement.grad.clone(), out.log_dims.grad.clone(), out.rotation.grad.clone())
+    (disp_kl, dims_kl, rot_kl), (disp_eq, dims_eq, rot_eq) = grads["kl"], grads["equalised"]
+    assert torch.allclose(disp_eq[:, 0], disp_kl[:, 0], atol=1e-7)
+    assert torch.allclose(dims_eq, dims_kl, atol=1e-7)
+    assert torch.allclose(rot_eq[:, 0], rot_kl[:, 0], atol=1e-7)
+    assert disp_kl[0, 1:, :, 1, 5].abs().max() > 1e-4
+    assert (disp_eq[0, 1:, :, 1, 5].norm() - 4.0 * disp_kl[0, 1:, :, 1, 5].norm()).abs() < 1e-3 * disp_eq.norm()
     from lfplatform.losses import LaserFlowLoss
 
     with pytest.raises(LossInputError, match="model.loss.mean_gradient must be one of kl, equalised"):

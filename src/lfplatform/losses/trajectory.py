@@ -107,8 +107,9 @@ def trajectory_loss(
         object_weight: per-pixel weight: "object" (1 / n, n the object's foreground pixels: every object
             once), "capped" (1 / max(n, object_weight_cap)) or "pixel" (1).
         object_weight_cap: the cap of "capped", in points (>= 1).
-        mean_gradient: "kl" (the paper's divergence) or "equalised" (the means' gradient of step t scaled by
-            b_t / b_0, same loss value; see the module docstring). Only with ``uncertainty``.
+        mean_gradient: "kl" (the paper's divergence) or "equalised" (step t's gradient on the motion of steps
+            1..t scaled by b_t / b_0, the t = 0 box's as the KL's, same loss value; see the module docstring).
+            Only with ``uncertainty``.
 
     Returns:
         loss: scalar sum_{o,t} w_t v_ot l_ot / sum_{o,t} v_ot, l_ot the object's (pixel-averaged) loss at
@@ -162,10 +163,17 @@ def trajectory_loss(
         if mean_gradient == "equalised":
             log_b_fixed = log_b.detach()
             boost = torch.exp(log_b_fixed - log_b_fixed[:, :1])  # b_t / b_0 per axis
-            # zero in value; its gradient reaches the means only, (b_t / b_0 - 1) times the KL's
+            # The same corners with the t = 0 box (centre, yaw, dims) held fixed, so that the boosted gradient
+            # reaches the motion increments of steps 1..t only: a late step's error says where the object goes,
+            # not where it is now, and must not drag the t = 0 box (c_t = c_0 + sum_s R d_s).
+            centers = traj.centers - traj.centers[:, :1] + traj.centers[:, :1].detach()
+            yaw = traj.yaw - traj.yaw[:, :1] + traj.yaw[:, :1].detach()
+            dims = traj.dims.detach().unsqueeze(1).expand(-1, num_steps, -1)
+            motion_error = torch.einsum("ptkij,ptkj->ptki", to_track, box_corners(centers, dims, yaw) - gt_corners)
+            # zero in value (motion_error equals error); its gradient is (b_t / b_0 - 1) times the KL's
             per_dim = per_dim + (boost - 1.0) * (
-                laplace_kl_from_log_scales(zero, log_b_gt, error, log_b_fixed)
-                - laplace_kl_from_log_scales(zero, log_b_gt, error.detach(), log_b_fixed)
+                laplace_kl_from_log_scales(zero, log_b_gt, motion_error, log_b_fixed)
+                - laplace_kl_from_log_scales(zero, log_b_gt, motion_error.detach(), log_b_fixed)
             )
     else:
         per_dim = torch.abs(error)
