@@ -31,3 +31,18 @@ def test_series_skip_empty_and_non_finite_values_and_plot(tmp_path):
     assert json.loads((tmp_path / "c.json").read_text())["val/AP/vehicle"] == [[224, 0.25]]
     with pytest.raises(CurvesError, match="not found; pass a run directory"):
         read_series(tmp_path / "nope" / "metrics.csv")
+
+
+def test_several_runs_make_one_comparison_figure(tmp_path):
+    for name in ("a", "b"):
+        (tmp_path / name / "csv").mkdir(parents=True)
+        (tmp_path / name / "csv" / "metrics.csv").write_text(CSV)
+    out = tmp_path / "compare.png"
+    args = [str(tmp_path / "a"), str(tmp_path / "b"), "--labels", "kl,equalised", "--out", str(out)]
+    assert main([*args, "--json", str(tmp_path / "c.json")]) == 0
+    assert out.stat().st_size > 5000
+    assert set(json.loads((tmp_path / "c.json").read_text())) == {"kl", "equalised"}
+    with pytest.raises(SystemExit):
+        main([str(tmp_path / "a"), str(tmp_path / "b")])  # no --out
+    with pytest.raises(SystemExit):
+        main([str(tmp_path / "a"), str(tmp_path / "b"), "--labels", "one", "--out", str(out)])
