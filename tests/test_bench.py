@@ -9,16 +9,11 @@ import pytest
 import torch
 
 from lfplatform.bench.bev import BEVConfigError, BEVGrid, BEVNet, BEVUNet, voxelize_sweeps
-from lfplatform.bench.run import (
-    DEFAULT_SECTIONS,
-    StagedPipeline,
-    build_parser,
-    build_rv_network,
-    main,
-    parse_sensor,
-    simulate_inputs,
-    to_markdown,
-)
+from lfplatform.bench.configs import build_rv_network
+from lfplatform.bench.options import DEFAULT_SECTIONS, build_parser, parse_sensor
+from lfplatform.bench.pipeline import StagedPipeline, simulate_inputs
+from lfplatform.bench.report import to_markdown
+from lfplatform.bench.run import main
 from lfplatform.model.blocks import NetworkInputError
 
 TINY = [
@@ -62,6 +57,12 @@ def test_tiny_bench_writes_every_section_with_positive_ratios(tiny_report, capsy
     range_image = latency["range_image"]
     assert range_image["differing_pixels"] <= 0.01 * range_image["filled_pixels"] and _positive(range_image["ratio"])
     assert latency["folded_max_abs_difference"] < 1e-4 and _positive(latency["forward_folded_ms"])
+    # the network runs in the shipped memory format; the other one is the same function
+    assert latency["memory_format"] == "channels_last" and latency["other_format"] == "contiguous"
+    assert latency["other_format_max_abs_difference"] < 1e-4 and _positive(latency["forward_other_format_ms"])
+    assert _positive(latency["forward_gflops_per_s"])
+    if "bf16_skipped" not in latency:  # bf16 autocast: the same network, to bf16's 8-bit mantissa
+        assert _positive(latency["bf16_speedup"]) and 0 < latency["bf16_max_abs_difference"] < 1.0
     training = report["training"]
     assert _positive(training["loader_to_train_ratio"]) and _positive(training["train_samples_per_s"])
     assert training["meets_target"] == (training["loader_to_train_ratio"] >= 2.0)
@@ -71,6 +72,9 @@ def test_tiny_bench_writes_every_section_with_positive_ratios(tiny_report, capsy
     assert variants["current"]["runtime"]["channels_last"] and not variants["levers_off"]["runtime"]["channels_last"]
     assert variants["current"]["current_over_this"] == 1.0 and _positive(variants["levers_off"]["current_over_this"])
     assert 0 < training["train_step_matmul_share"] and training["train_step_gflop"] > 0
+    collate = training["collate"]
+    assert 0 < collate["collate_share"] < 1 and _positive(collate["collate_ms"]) and collate["batch_size"] >= 1
+    assert "CUDA" in training["pinned_memory"]["skipped"] or _positive(training["pinned_memory"]["pinned_speedup"])
     assert "fit" not in report  # two real fits only when asked for
     assert _positive(report["compute"]["gflops_per_s"])
     assert "skipped" in report["cuda"] or "device_name" in report["cuda"]
@@ -79,7 +83,8 @@ def test_tiny_bench_writes_every_section_with_positive_ratios(tiny_report, capsy
     assert [row["range_m"] for row in scaling["rows"]] == [10.0, 20.0]
     assert [row["bev_cells"][0] for row in scaling["rows"]] == [16, 24]  # ceil(2 R / 2 m) up to a multiple of 8
     for row in scaling["rows"]:
-        assert _positive(row["rv_ratio"]) and _positive(row["bev_ratio"])
+        assert _positive(row["rv_ratio"]) and _positive(row["bev_ratio"]) and _positive(row["bev_over_rv"])
+        assert row["bev_resolution_m"] == 2.0 and row["bev_coarse"] and "bev_fallback" not in row
     assert scaling["rows"][0]["rv_ratio"] == scaling["rows"][0]["bev_ratio"] == 1.0
 
 
@@ -157,15 +162,18 @@ def test_markdown_renders_cuda_variants_and_skipped_bev_rows(tiny_report):
     _, report = tiny_report
     report = json.loads(json.dumps(report))
     report["cuda"] = {
-        "device_name": "NVIDIA H100",
-        "8x128": {"fp32_ms": 4.0, "bf16_autocast_ms": 2.5, "compile_error": "BackendCompilerFailed: no triton"},
-    }
+        "device_name": "NVIDIA H100", "paper_end_to_end_ms": 60.0,
+        "8x128": {"end_to_end_ms": 12.5, "fp32_ms": 4.0, "bf16_autocast_ms": 2.5,
+                  "compile_error": "BackendCompilerFailed: no triton"},
+    }  # fmt: skip
     last = report["scaling"]["rows"][-1]
-    del last["bev_ms"], last["bev_ratio"]
+    del last["bev_ms"], last["bev_ratio"], last["bev_over_rv"]
     last["bev_skipped"] = "needs about 9.9 GiB, more than this machine has free"
+    last.update(bev_resolution_m=0.8, bev_coarse=True)
     text = to_markdown(report)
-    assert "| 8x128 | 4.0 | 2.5 | BackendCompilerFailed: no triton | - |" in text
+    assert "| 8x128 | 12.5 | 60.0 | 4.0 | 2.5 | BackendCompilerFailed: no triton | - |" in text
     assert "skipped (needs about 9.9 GiB" in text and "Device: NVIDIA H100." in text
+    assert "| 0.8 (coarse) | 24x24 | skipped" in text
 
 
 @pytest.mark.slow
