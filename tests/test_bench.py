@@ -60,7 +60,9 @@ def test_tiny_bench_writes_every_section_with_positive_ratios(tiny_report, capsy
     # the network runs in the shipped memory format; the other one is the same function
     assert latency["memory_format"] == "channels_last" and latency["other_format"] == "contiguous"
     assert latency["other_format_max_abs_difference"] < 1e-4 and _positive(latency["forward_other_format_ms"])
-    assert _positive(latency["forward_gflops_per_s"])
+    assert _positive(latency["forward_gflops_per_s"]) and _positive(latency["matmul_in_turn_gflops_per_s"])
+    assert latency["forward_matmul_share"] == pytest.approx(
+        latency["forward_gflops_per_s"] / latency["matmul_in_turn_gflops_per_s"])
     if "bf16_skipped" not in latency:  # bf16 autocast: the same network, to bf16's 8-bit mantissa
         assert _positive(latency["bf16_speedup"]) and 0 < latency["bf16_max_abs_difference"] < 1.0
     training = report["training"]

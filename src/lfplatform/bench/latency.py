@@ -13,7 +13,7 @@ from lfplatform.bench.memory import peak_memory_mib
 from lfplatform.bench.options import BenchSettings
 from lfplatform.bench.pipeline import StagedPipeline, pipeline_for
 from lfplatform.bench.reference import numpy_range_image
-from lfplatform.bench.timing import median_ms, time_in_turn
+from lfplatform.bench.timing import matmul_call, median_ms, time_in_turn
 from lfplatform.data.range_image import build_range_image
 from lfplatform.model.fold import fold_batchnorm
 from lfplatform.model.runtime import memory_format_of, set_memory_format
@@ -37,7 +37,8 @@ def _max_abs_difference(a: Any, b: Any) -> float:
 @torch.no_grad()
 def forward_variants(pipeline: StagedPipeline, batch: Any, settings: BenchSettings) -> dict[str, Any]:
     """The network forward as built (the shipped memory format), in the other memory format, with BatchNorm
-    folded into the convolutions and under bf16 autocast (where the device supports bf16), timed in turn."""
+    folded into the convolutions and under bf16 autocast (where the device supports bf16), timed in turn with
+    the reference fp32 matmul (TF32 is off by default)."""
     network, device = pipeline.network, settings.device
     shipped_nhwc = memory_format_of(network) == torch.channels_last
     other_format = set_memory_format(copy.deepcopy(network), not shipped_nhwc)
@@ -52,6 +53,9 @@ def forward_variants(pipeline: StagedPipeline, batch: Any, settings: BenchSettin
     no_bf16 = bf16_support(device)
     if no_bf16 is None:
         calls["forward_bf16_autocast_ms"] = bf16
+    # the reference rate, measured in the same turns: on a shared machine a matmul timed at another moment
+    # sees another load, and the forward's share of it would be a ratio of two different machines
+    calls["matmul_ms"], matmul_flops = matmul_call(device)
     reference = network(batch)
     result: dict[str, Any] = {
         "memory_format": "channels_last" if shipped_nhwc else "contiguous",
@@ -60,6 +64,7 @@ def forward_variants(pipeline: StagedPipeline, batch: Any, settings: BenchSettin
         "other_format_max_abs_difference": _max_abs_difference(reference, other_format(batch)),
         **time_in_turn(calls, settings.runs, settings.warmup, device),
     }
+    result["matmul_in_turn_gflops_per_s"] = matmul_flops / 1e9 / (result.pop("matmul_ms") / 1000.0)
     if no_bf16 is None:
         result["bf16_max_abs_difference"] = _max_abs_difference(reference, bf16())
         result["bf16_speedup"] = result["forward_ms"] / result["forward_bf16_autocast_ms"]
@@ -121,6 +126,8 @@ def latency_section(settings: BenchSettings, log: Callable[[str], None]) -> dict
             "range_image": range_image,
             **forward,
             "forward_gflops_per_s": network_flops / 1e9 / (forward["forward_ms"] / 1000.0),
+            "forward_matmul_share": network_flops / 1e9 / (forward["forward_ms"] / 1000.0)
+            / forward["matmul_in_turn_gflops_per_s"],
             "detections": int(state["detections"][0]["boxes"].shape[0]),
         }
     return results

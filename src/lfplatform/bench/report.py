@@ -84,11 +84,14 @@ def _latency_markdown(latency: Mapping[str, Any], compute: Mapping[str, Any] | N
     if compute:
         reference = compute["gflops_per_s"]
         staged = ", ".join(f"{n} {100 * latency[n]['network_gflops_per_s'] / reference:.0f}%" for n in names)
-        whole = ", ".join(f"{n} {fmt(latency[n]['forward_gflops_per_s'])} GFLOP/s, "
-                          f"{100 * latency[n]['forward_gflops_per_s'] / reference:.0f}%" for n in names)  # fmt: skip
         lines += ["", f"Large fp32 matmul ({compute['size']}x{compute['size']}) on the same device: "
-                  f"{fmt(reference)} GFLOP/s. The network reaches, stage by stage, {staged} of it; as one "
-                  f"forward call (the *network forward* row): {whole} (target >= 50%)."]  # fmt: skip
+                  f"{fmt(reference)} GFLOP/s (the compute section); the network reaches, stage by stage, {staged} "
+                  "of it."]  # fmt: skip
+    whole = ", ".join(f"{n} {fmt(latency[n]['forward_gflops_per_s'])} GFLOP/s against "
+                      f"{fmt(latency[n]['matmul_in_turn_gflops_per_s'])}, "
+                      f"{100 * latency[n]['forward_matmul_share']:.0f}%" for n in names)  # fmt: skip
+    lines += ["", f"Network forward (one call, the *network forward* row) against the fp32 matmul timed in the same "
+              f"turns: {whole} (target >= 50%)."]  # fmt: skip
     return lines + [""]
 
 

@@ -46,15 +46,23 @@ def median_ms(seconds: Sequence[float]) -> float:
     return 1000.0 * statistics.median(seconds)
 
 
+def matmul_call(device: torch.device) -> tuple[Callable[[], Any], int]:
+    """(a call of a large square fp32 matmul on ``device``, its FLOPs): 2048 on CPU, 8192 on CUDA (call it with
+    TF32 off, see :func:`matmul_gflops`)."""
+    size = 8192 if device.type == "cuda" else 2048
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    return (lambda: a @ b), 2 * size**3
+
+
 def matmul_gflops(device: torch.device, runs: int = 5) -> dict[str, Any]:
     """fp32 GFLOP/s of a large square matmul (TF32 off) on ``device``."""
-    size = 8192 if device.type == "cuda" else 2048
     previous_tf32 = torch.backends.cuda.matmul.allow_tf32
     torch.backends.cuda.matmul.allow_tf32 = False
     try:
-        a = torch.randn(size, size, device=device)
-        b = torch.randn(size, size, device=device)
-        seconds = time_calls(lambda: a @ b, runs, 1, device)
+        call, flops = matmul_call(device)
+        seconds = time_calls(call, runs, 1, device)
     finally:
         torch.backends.cuda.matmul.allow_tf32 = previous_tf32
-    return {"size": size, "runs": runs, "gflops_per_s": 2.0 * size**3 / statistics.median(seconds) / 1e9}
+    size = 8192 if device.type == "cuda" else 2048
+    return {"size": size, "runs": runs, "gflops_per_s": flops / statistics.median(seconds) / 1e9}
