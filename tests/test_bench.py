@@ -63,6 +63,8 @@ def test_tiny_bench_writes_every_section_with_positive_ratios(tiny_report, capsy
     assert _positive(latency["forward_gflops_per_s"]) and _positive(latency["matmul_in_turn_gflops_per_s"])
     assert latency["forward_matmul_share"] == pytest.approx(
         latency["forward_gflops_per_s"] / latency["matmul_in_turn_gflops_per_s"])
+    assert latency["forward_folded_matmul_share"] == pytest.approx(
+        latency["forward_matmul_share"] * latency["forward_ms"] / latency["forward_folded_ms"])
     if "bf16_skipped" not in latency:  # bf16 autocast: the same network, to bf16's 8-bit mantissa
         assert _positive(latency["bf16_speedup"]) and 0 < latency["bf16_max_abs_difference"] < 1.0
     training = report["training"]

@@ -128,6 +128,8 @@ def latency_section(settings: BenchSettings, log: Callable[[str], None]) -> dict
             "forward_gflops_per_s": network_flops / 1e9 / (forward["forward_ms"] / 1000.0),
             "forward_matmul_share": network_flops / 1e9 / (forward["forward_ms"] / 1000.0)
             / forward["matmul_in_turn_gflops_per_s"],
+            "forward_folded_matmul_share": network_flops / 1e9 / (forward["forward_folded_ms"] / 1000.0)
+            / forward["matmul_in_turn_gflops_per_s"],
             "detections": int(state["detections"][0]["boxes"].shape[0]),
         }
     return results

@@ -90,8 +90,9 @@ def _latency_markdown(latency: Mapping[str, Any], compute: Mapping[str, Any] | N
     whole = ", ".join(f"{n} {fmt(latency[n]['forward_gflops_per_s'])} GFLOP/s against "
                       f"{fmt(latency[n]['matmul_in_turn_gflops_per_s'])}, "
                       f"{100 * latency[n]['forward_matmul_share']:.0f}%" for n in names)  # fmt: skip
+    folded = ", ".join(f"{n} {100 * latency[n]['forward_folded_matmul_share']:.0f}%" for n in names)
     lines += ["", f"Network forward (one call, the *network forward* row) against the fp32 matmul timed in the same "
-              f"turns: {whole} (target >= 50%)."]  # fmt: skip
+              f"turns: {whole}; with BatchNorm folded (the same FLOPs): {folded} (target >= 50%)."]  # fmt: skip
     return lines + [""]
 
 
