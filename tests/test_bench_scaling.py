@@ -27,6 +27,7 @@ def test_a_range_that_does_not_fit_falls_back_to_the_coarse_grid_flagged(tmp_pat
     assert [r["bev_coarse"] for r in rows] == [True, True]  # both coarser than the standard 0.2 m
     assert "bev_fallback" not in rows[0] and "0.5 m needs more memory" in rows[1]["bev_fallback"]
     assert all(r["bev_ms"] > 0 and r["bev_over_rv"] > 0 for r in rows)
+    assert rows[0]["bev_ratio"] == 1.0 and "bev_ratio" not in rows[1]  # no ratio across cell sizes
     assert "| 2 (coarse) | 24x24 |" in (tmp_path / "bench.md").read_text()
 
 

@@ -115,7 +115,7 @@ def scaling_section(settings: BenchSettings, log: Callable[[str], None]) -> dict
         row["rv_ratio"] = row["rv_ms"] / first["rv_ms"]
         if "bev_ms" in row:
             row["bev_over_rv"] = row["bev_ms"] / row["rv_ms"]
-            if "bev_ms" in first:
+            if "bev_ms" in first and row["bev_resolution_m"] == first["bev_resolution_m"]:  # like with like
                 row["bev_ratio"] = row["bev_ms"] / first["bev_ms"]
     return {
         "sensor": sensor.name,
