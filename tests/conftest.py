@@ -32,6 +32,20 @@ TINY_RUN = [
 ]
 
 
+def group_config(group: str, name: str) -> dict:
+    """The shipped config ``<group>/<name>.yaml``, from lfplatform's configs or an installed plugin's."""
+    from omegaconf import OmegaConf
+
+    from hydra_plugins.lfplatform_searchpath.lfplatform_searchpath import plugin_config_folders
+
+    folders = [REPO / "configs"] + [folder for _, folder in plugin_config_folders()]
+    for folder in folders:
+        path = folder / group / f"{name}.yaml"
+        if path.is_file():
+            return OmegaConf.to_container(OmegaConf.load(path))
+    raise FileNotFoundError(f"no {group}/{name}.yaml in {[str(f) for f in folders]}")
+
+
 @pytest.fixture(autouse=True)
 def _wandb_disabled(monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "disabled")

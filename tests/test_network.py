@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,9 +18,11 @@ from lfplatform.model.fusion import EarlyFusion, LateFusion, ProposedFusion, ego
 from lfplatform.model.heads import MulticlassHead, VehicleHead
 from lfplatform.model.network import LaserFlowNet, build_network
 from lfplatform.model.warp import warp_to_current_frame
-from lfplatform.registry import RegistryError
+from lfplatform.model.fusion.base import Fusion, SweepFusion
+from lfplatform.registry import FUSION, RegistryError
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+from conftest import group_config
+
 B, SWEEPS, H, W, STEPS = 2, 3, 8, 64, 4
 SENSOR = SensorSpec("test8", tuple(np.linspace(8.0, -20.0, H)), W, max_range=60.0)
 SMALL_BACKBONE = {"channels": 8, "num_stages": 3, "blocks_per_stage": 1}
@@ -61,16 +62,12 @@ def make_batch(seed: int = 0, channels: int = 3) -> Batch:
     )
 
 
-def _config(group: str, name: str) -> dict:
-    return OmegaConf.to_container(OmegaConf.load(CONFIGS / group / f"{name}.yaml"))
-
-
 @pytest.mark.parametrize("head_name", ["vehicle", "multiclass"])
-@pytest.mark.parametrize("fusion_name", ["proposed", "late", "early"])
+@pytest.mark.parametrize("fusion_name", FUSION.names())
 def test_shapes_and_every_parameter_gets_a_finite_gradient(fusion_name, head_name):
     torch.manual_seed(0)
     batch = make_batch(channels=5)
-    fusion_cfg, head_cfg = _config("fusion", fusion_name), _config("head", head_name)
+    fusion_cfg, head_cfg = group_config("fusion", fusion_name), group_config("head", head_name)
     assert fusion_cfg["name"] == fusion_name and head_cfg["name"] == head_name
     net = build_network(
         OmegaConf.create(fusion_cfg), SMALL_BACKBONE, head_cfg,
@@ -89,6 +86,35 @@ def test_shapes_and_every_parameter_gets_a_finite_gradient(fusion_name, head_nam
         assert parameter.grad is not None, f"{name} got no gradient"
         assert torch.isfinite(parameter.grad).all(), f"{name} has a non-finite gradient"
     assert sum(p.grad.abs().sum() for p in net.fusion.parameters()) > 0
+    assert isinstance(net.fusion, Fusion) and net.fusion.sensor is SENSOR and net.fusion.num_sweeps == SWEEPS
+
+
+@pytest.mark.parametrize("fusion_name", [n for n in FUSION.names() if issubclass(FUSION.get(n), SweepFusion)])
+def test_sweep_fusion_forward_is_its_three_named_steps(fusion_name):
+    """encode -> transform_previous -> warp_and_concatenate, the steps streaming inference calls one by one."""
+    torch.manual_seed(0)
+    batch = make_batch()
+    options = {k: v for k, v in group_config("fusion", fusion_name).items() if k != "name"}
+    fusion = FUSION.get(fusion_name)(3, SWEEPS, SENSOR, **options).eval()
+    assert fusion.supports_streaming
+    with torch.no_grad():
+        features = fusion.encode(batch.images.flatten(0, 1)).unflatten(0, (B, SWEEPS))
+        assert features.shape == (B, SWEEPS, fusion.feature_channels, H, W)
+        xyz, valid, poses = batch.previous_geometry()
+        previous = fusion.transform_previous(features[:, 1:].flatten(0, 1), xyz, valid, poses)
+        stepwise = fusion.warp_and_concatenate(features[:, 0], previous, xyz, valid, poses)
+        whole = fusion(batch)
+    assert whole.shape == (B, fusion.out_channels, H, W)
+    torch.testing.assert_close(stepwise, whole)
+
+
+def test_previous_geometry_flattens_the_previous_sweeps_sample_by_sample():
+    batch = make_batch()
+    xyz, valid, poses = batch.previous_geometry()
+    assert xyz.shape == (B * (SWEEPS - 1), H, W, 3) and valid.shape == (B * (SWEEPS - 1), H, W)
+    assert poses.shape == (B * (SWEEPS - 1), 4, 4)
+    assert torch.equal(xyz[SWEEPS - 1], batch.xyz[1, 1]) and torch.equal(valid[1], batch.valid[0, 2])
+    assert torch.equal(poses[2 * (SWEEPS - 1) - 1], batch.sweep_to_current[1, SWEEPS - 1])
 
 
 def test_proposed_output_is_current_features_then_warped_features_and_masks():
@@ -100,9 +126,7 @@ def test_proposed_output_is_current_features_then_warped_features_and_masks():
     fused = fusion(batch)
     assert calls == [B * SWEEPS]  # the shared feature CNN runs once over all sweeps
     assert fusion.out_channels == 6 + (SWEEPS - 1) * 7 == fused.shape[1]
-    prev_xyz = batch.xyz[:, 1:].reshape(-1, H, W, 3)
-    prev_valid = batch.valid[:, 1:].reshape(-1, H, W)
-    prev_poses = batch.sweep_to_current[:, 1:].reshape(-1, 4, 4)
+    prev_xyz, prev_valid, prev_poses = batch.previous_geometry()
     _, mask = warp_to_current_frame(
         torch.zeros(B * (SWEEPS - 1), 1, H, W), prev_xyz, prev_valid, prev_poses, SENSOR.elevations(), W
     )
@@ -213,7 +237,7 @@ def test_head_initial_outputs_follow_the_priors():
         MulticlassHead(16, STEPS, prior_probability=0.5)
 
 
-def test_build_network_rejects_bad_configs_and_mismatched_batches():
+def test_build_network_rejects_bad_configs_and_mismatched_batches(monkeypatch):
     kwargs = dict(in_channels=3, num_sweeps=SWEEPS, num_time_steps=STEPS, sensor=SENSOR)
     with pytest.raises(NetworkInputError, match=r"unknown option\(s\) \['kernels'\] for fusion 'late'"):
         build_network({"name": "late", "kernels": 3}, SMALL_BACKBONE, {"name": "vehicle"}, **kwargs)
@@ -223,6 +247,10 @@ def test_build_network_rejects_bad_configs_and_mismatched_batches():
         build_network({"name": "bev"}, SMALL_BACKBONE, {"name": "vehicle"}, **kwargs)
     with pytest.raises(NetworkInputError, match="ego_motion_frame"):
         build_network({"name": "proposed", "ego_motion_frame": "world"}, SMALL_BACKBONE, {"name": "vehicle"}, **kwargs)
+    monkeypatch.setitem(FUSION._objects, "plain_module", torch.nn.Identity)
+    monkeypatch.setitem(FUSION._origins, "plain_module", "a test")
+    with pytest.raises(NetworkInputError, match="'plain_module' .*not a subclass of lfplatform.model.fusion.Fusion"):
+        build_network({"name": "plain_module"}, SMALL_BACKBONE, {"name": "vehicle"}, **kwargs)
     net = build_network({"name": "early"}, SMALL_BACKBONE, {"name": "vehicle"}, **kwargs)
     assert isinstance(net, LaserFlowNet)
     with pytest.raises(NetworkInputError, match="built for in_channels=3"):

@@ -12,7 +12,8 @@ from lfplatform.model.blocks import NetworkInputError
 from lfplatform.model.fold import count_batchnorms, fold_batchnorm
 from lfplatform.model.network import build_network
 from lfplatform.model.runtime import RuntimeConfig, configure_network, memory_format_of, set_memory_format
-from test_network import CONFIGS, SENSOR, SMALL_BACKBONE, STEPS, _config, make_batch
+from conftest import REPO, group_config
+from test_network import SENSOR, SMALL_BACKBONE, STEPS, make_batch
 
 FIELDS = ("logits", "log_dims", "displacement", "rotation", "log_scale")
 
@@ -20,7 +21,7 @@ FIELDS = ("logits", "log_dims", "displacement", "rotation", "log_scale")
 def _network(fusion: str = "proposed", seed: int = 0):
     torch.manual_seed(seed)
     return build_network(
-        _config("fusion", fusion), {**SMALL_BACKBONE, "channels": 16}, _config("head", "vehicle"),  # NHWC needs >= 16
+        group_config("fusion", fusion), {**SMALL_BACKBONE, "channels": 16}, group_config("head", "vehicle"),  # NHWC needs >= 16
         in_channels=5, num_sweeps=3, num_time_steps=STEPS, sensor=SENSOR,
     )  # fmt: skip
 
@@ -104,7 +105,7 @@ def test_shipped_trainer_configs_carry_the_runtime_block():
         cfg = compose_config([f"trainer={trainer}"])
         config = RuntimeConfig.from_config(cfg.trainer.runtime)
         assert config.channels_last and not config.compile
-    assert (CONFIGS / "trainer" / "cpu.yaml").read_text().count("runtime:") == 1
+    assert (REPO / "configs" / "trainer" / "cpu.yaml").read_text().count("runtime:") == 1
 
 
 def test_configure_network_sets_threads_and_format():
@@ -140,7 +141,7 @@ def test_networks_under_sixteen_channels_stay_nchw(caplog):
     from lfplatform.model.runtime import NHWC_MIN_CHANNELS, channels_last_supported
 
     narrow = build_network(
-        _config("fusion", "proposed"), {**SMALL_BACKBONE, "channels": NHWC_MIN_CHANNELS // 2}, _config("head", "vehicle"),
+        group_config("fusion", "proposed"), {**SMALL_BACKBONE, "channels": NHWC_MIN_CHANNELS // 2}, group_config("head", "vehicle"),
         in_channels=5, num_sweeps=3, num_time_steps=STEPS, sensor=SENSOR,
     )  # fmt: skip
     assert not channels_last_supported(narrow)
@@ -149,7 +150,7 @@ def test_networks_under_sixteen_channels_stay_nchw(caplog):
     assert memory_format_of(narrow) == torch.contiguous_format
     assert "fewer than 16 channels" in caplog.text
     wide = build_network(
-        _config("fusion", "proposed"), {**SMALL_BACKBONE, "channels": NHWC_MIN_CHANNELS}, _config("head", "vehicle"),
+        group_config("fusion", "proposed"), {**SMALL_BACKBONE, "channels": NHWC_MIN_CHANNELS}, group_config("head", "vehicle"),
         in_channels=5, num_sweeps=3, num_time_steps=STEPS, sensor=SENSOR,
     )  # fmt: skip
     assert channels_last_supported(wide)

@@ -20,16 +20,14 @@ from lfplatform.inference import (
     sweep_input_from_scene,
 )
 from lfplatform.model.network import build_network
+from lfplatform.registry import FUSION
+
+from conftest import group_config
 
 SENSOR = SensorSpec("tiny16", tuple(np.linspace(10.0, -25.0, 16)), 128, max_range=60.0)
 NUM_SWEEPS = 3
 FRAMES = 7  # frames with a full history
 SIM = SimConfig(num_sweeps=NUM_SWEEPS - 1 + FRAMES, warmup_s=0.5, ego_speed_min=6.0, ego_speed_max=10.0)
-FUSION_OPTIONS = {
-    "proposed": {"name": "proposed", "channels": 8, "feature_layers": 2, "transformer_layers": 2},
-    "late": {"name": "late", "channels": 8, "feature_layers": 2},
-    "early": {"name": "early", "channels": 8, "layers": 2},
-}
 
 
 @pytest.fixture(scope="module")
@@ -42,10 +40,16 @@ def builder():
     return SampleBuilder(SENSOR, num_sweeps=NUM_SWEEPS, future_steps=2, map_channels=True)
 
 
+def _fusion_options(fusion: str) -> dict:
+    """The shipped config of a registered fusion, with 8 channels where it has a channel option."""
+    options = group_config("fusion", fusion)
+    return {**options, "channels": 8} if "channels" in options else options
+
+
 def _network(fusion: str, builder: SampleBuilder):
     torch.manual_seed(0)
     net = build_network(
-        FUSION_OPTIONS[fusion], {"channels": 8, "num_stages": 2, "blocks_per_stage": 1}, {"name": "vehicle"},
+        _fusion_options(fusion), {"channels": 8, "num_stages": 2, "blocks_per_stage": 1}, {"name": "vehicle"},
         in_channels=builder.in_channels, num_sweeps=NUM_SWEEPS, num_time_steps=builder.time_steps, sensor=SENSOR,
     )
     # non-trivial running statistics, so that eval-mode BatchNorm is not the identity
@@ -64,11 +68,13 @@ def _max_difference(a, b) -> float:
     )
 
 
-@pytest.mark.parametrize("fusion", ["proposed", "late", "early"])
+@pytest.mark.parametrize("fusion", FUSION.names())
 def test_streaming_equals_full_recompute_over_a_moving_sequence(fusion, scene, builder):
     net = _network(fusion, builder)
     predictor = StreamingPredictor(net, SENSOR, NUM_SWEEPS, builder.channel_names)
-    assert predictor.mode == ("recompute" if fusion == "early" else "cached")
+    assert predictor.mode == ("cached" if net.fusion.supports_streaming else "recompute")
+    if fusion in ("proposed", "late", "early"):
+        assert predictor.mode == ("recompute" if fusion == "early" else "cached")
     poses = np.stack([s.sensor_to_world for s in scene.sweeps])
     assert np.linalg.norm(poses[-1, :3, 3] - poses[0, :3, 3]) > 3.0  # the ego really moves
 

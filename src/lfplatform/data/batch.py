@@ -50,6 +50,20 @@ class Batch:
     def num_sweeps(self) -> int:
         return int(self.images.shape[1])
 
+    def previous_geometry(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The previous sweeps' geometry flattened over samples, sample by sample (sweep 1 first in each).
+
+        Returns:
+            xyz (B S, H, W, 3), valid (B S, H, W), sweep_to_current (B S, 4, 4).
+        """
+        b, s1, h, w, _ = self.xyz.shape
+        n = b * (s1 - 1)
+        return (
+            self.xyz[:, 1:].reshape(n, h, w, 3),
+            self.valid[:, 1:].reshape(n, h, w),
+            self.sweep_to_current[:, 1:].reshape(n, 4, 4),
+        )
+
     def _map_tensors(self, fn) -> "Batch":
         return Batch(**{
             f.name: fn(getattr(self, f.name)) if isinstance(getattr(self, f.name), torch.Tensor) else getattr(self, f.name)

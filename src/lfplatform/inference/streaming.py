@@ -1,6 +1,7 @@
 """Streaming inference over a sweep sequence, reusing each sweep's feature-CNN output across frames.
 
-What is legitimately reusable from one frame to the next (``proposed`` and ``late`` fusion):
+What is legitimately reusable from one frame to the next (``proposed`` and ``late`` fusion; any
+:class:`~lfplatform.model.fusion.base.SweepFusion` has the same three steps):
 
 - **Feature CNN output of every sweep: reusable.** The shared feature CNN sees only that sweep's own range
   image, in that sweep's own image frame; nothing about the current pose enters it. In eval mode its
@@ -20,8 +21,9 @@ the transformer (S maps), the warp (S maps), the backbone and the heads cost the
 
 ``early`` fusion renders the previous sweeps' *raw* points into the current image frame and feeds one CNN
 with them: there is no per-sweep feature to keep, so :class:`StreamingPredictor` keeps the raw sweeps and
-recomputes the whole network every frame (``mode == "recompute"``); so does any fusion that is not a
-:class:`~lfplatform.model.fusion.proposed.SweepFeatureFusion` (e.g. a plugin's).
+recomputes the whole network every frame (``mode == "recompute"``); so does any fusion whose
+``supports_streaming`` is False. A streaming fusion's steps (``encode``, ``transform_previous``,
+``warp_and_concatenate``) are the ones its ``forward`` composes, so the two paths compute the same thing.
 
 Until S+1 sweeps have been seen, the missing oldest sweeps are filled in by repeating the oldest sweep seen
 so far, with its own pose (so the warp of the repeated sweep is still geometrically exact);
@@ -47,10 +49,9 @@ from lfplatform.data.structures import Scene
 from lfplatform.decode.postprocess import detect_objects
 from lfplatform.geometry.se3 import relative_pose
 from lfplatform.model.fold import fold_batchnorm as fold_batchnorm_into_convolutions
-from lfplatform.model.fusion.proposed import SweepFeatureFusion, ego_motion_features
+from lfplatform.model.fusion.base import SweepFusion
 from lfplatform.model.network import LaserFlowNet
 from lfplatform.model.outputs import HeadOutput
-from lfplatform.model.warp import warp_to_current_frame
 
 
 class StreamingError(ValueError):
@@ -146,54 +147,31 @@ def batch_from_sweeps(
 
 
 def transform_previous_features(
-    fusion: SweepFeatureFusion,
+    fusion: SweepFusion,
     previous: torch.Tensor,
     xyz: torch.Tensor,
     valid: torch.Tensor,
     sweep_to_current: torch.Tensor,
 ) -> torch.Tensor:
-    """The transformer CNN on N previous-sweep feature maps (identity for ``late`` fusion).
+    """:meth:`SweepFusion.transform_previous` of ``fusion``: (N, F, H, W) previous-sweep features -> (N, F, H, W).
 
-    Args:
-        previous: (N, F, H, W) feature-CNN outputs, each in its own image frame.
-        xyz: (N, H, W, 3), valid: (N, H, W), sweep_to_current: (N, 4, 4) of the same sweeps.
-
-    Returns:
-        (N, F, H, W).
+    This function and :func:`warp_and_concatenate` name the steps for callers that time them one by one
+    (``lfplatform bench``); they add nothing to the fusion's own methods.
     """
-    if fusion.transformer is None:
-        return previous
-    ego = ego_motion_features(xyz, valid, sweep_to_current, fusion.ego_motion_frame).to(previous.dtype)
-    return fusion.transformer(torch.cat([previous, ego], dim=1))
+    return fusion.transform_previous(previous, xyz, valid, sweep_to_current)
 
 
 def warp_and_concatenate(
-    fusion: SweepFeatureFusion,
+    fusion: SweepFusion,
     current: torch.Tensor,
     previous: torch.Tensor,
     xyz: torch.Tensor,
     valid: torch.Tensor,
     sweep_to_current: torch.Tensor,
 ) -> torch.Tensor:
-    """Warp the S transformed previous maps of one sample into the current frame and concatenate.
-
-    Args:
-        current: (1, F, H, W) current sweep's features.
-        previous: (S, F, H, W) transformed previous-sweep features, sweep 1 (newest) first.
-        xyz: (S, H, W, 3), valid: (S, H, W), sweep_to_current: (S, 4, 4) of the previous sweeps.
-
-    Returns:
-        (1, F + S (F + 1), H, W): current features, then per previous sweep its warped features and warp mask,
-        the layout of :meth:`SweepFeatureFusion.forward`.
-    """
-    num_previous, channels, h, w = previous.shape
-    if num_previous == 0:
-        return current
-    warped, mask = warp_to_current_frame(
-        previous, xyz, valid, sweep_to_current, fusion.beam_elevations, w, fusion.elevation_limits
-    )
-    per_sweep = torch.cat([warped, mask], dim=1).reshape(1, num_previous * (channels + 1), h, w)
-    return torch.cat([current, per_sweep], dim=1)
+    """:meth:`SweepFusion.warp_and_concatenate` of ``fusion``: current (B, F, H, W) and the transformed previous
+    maps (B S, F, H, W) -> the fused map (B, out_channels, H, W)."""
+    return fusion.warp_and_concatenate(current, previous, xyz, valid, sweep_to_current)
 
 
 def _default_channel_names(in_channels: int) -> tuple[str, ...]:
@@ -225,8 +203,8 @@ class StreamingPredictor:
             intensity, valid [, height_above_ground, on_road] as the network's channel count says.
 
     Attributes:
-        mode: ``cached`` (feature maps kept, ``proposed``/``late``) or ``recompute`` (raw sweeps kept, every
-            frame runs the whole network: ``early`` fusion and other fusions).
+        mode: ``cached`` (feature maps kept: fusions whose ``supports_streaming`` is True, e.g. ``proposed``,
+            ``late``) or ``recompute`` (raw sweeps kept, every frame runs the whole network, e.g. ``early``).
     """
 
     def __init__(
@@ -259,7 +237,7 @@ class StreamingPredictor:
             raise StreamingError(
                 f"{len(self.channel_names)} channel_names for a network with {fusion.in_channels} input channels"
             )
-        self.mode = "cached" if isinstance(fusion, SweepFeatureFusion) else "recompute"
+        self.mode = "cached" if fusion.supports_streaming else "recompute"
         self._history: deque[_CachedSweep] = deque(maxlen=self.num_sweeps)
 
     @property
@@ -307,7 +285,7 @@ class StreamingPredictor:
         device = self._device
         features = None
         if self.mode == "cached":
-            features = self.network.fusion.feature_net(sweep.images.unsqueeze(0).to(device))[0]
+            features = self.network.fusion.encode(sweep.images.unsqueeze(0).to(device))[0]
         self._history.appendleft(_CachedSweep(sweep, features))
         history = list(self._history)
         if self.mode == "recompute":
@@ -317,15 +295,15 @@ class StreamingPredictor:
 
     def _fuse_cached(self, history: list[_CachedSweep], device: torch.device) -> HeadOutput:
         """Head outputs from the num_sweeps cached feature maps (current first) and their geometry."""
-        fusion: SweepFeatureFusion = self.network.fusion
+        fusion: SweepFusion = self.network.fusion
         features = torch.stack([h.features for h in history])  # (S+1, F, H, W)
         fused = features[:1]
         if len(history) > 1:
             poses = sweep_to_current_poses([h.sweep.sensor_to_world for h in history])[1:].to(device)
             xyz = torch.stack([h.sweep.xyz for h in history[1:]]).to(device)
             valid = torch.stack([h.sweep.valid for h in history[1:]]).to(device)
-            previous = transform_previous_features(fusion, features[1:], xyz, valid, poses)
-            fused = warp_and_concatenate(fusion, fused, previous, xyz, valid, poses)
+            previous = fusion.transform_previous(features[1:], xyz, valid, poses)
+            fused = fusion.warp_and_concatenate(fused, previous, xyz, valid, poses)
         return self.network.head(self.network.backbone(fused))
 
 def predict_sequence(

@@ -92,6 +92,11 @@ def build_network(
             raise NetworkInputError(f"{kind} config needs a 'name' key naming the registered {kind}")
     fusion_name, head_name = fusion_options.pop("name"), head_options.pop("name")
     fusion_cls, head_cls = FUSION.get(fusion_name), HEAD.get(head_name)
+    if not (isinstance(fusion_cls, type) and issubclass(fusion_cls, Fusion)):
+        raise NetworkInputError(
+            f"fusion '{fusion_name}' (from {FUSION.origin(fusion_name)}) is not a subclass of "
+            "lfplatform.model.fusion.Fusion; derive it from Fusion (or SweepFusion), see docs/plugins.md"
+        )
     fusion = _construct(fusion_cls, (in_channels, num_sweeps, sensor), fusion_options, f"fusion '{fusion_name}'")
     backbone = _construct(RangeUNet, (fusion.out_channels,), backbone_options, "the backbone")
     head = _construct(head_cls, (backbone.out_channels, num_time_steps), head_options, f"head '{head_name}'")

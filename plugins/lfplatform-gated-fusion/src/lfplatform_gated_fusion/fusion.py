@@ -6,20 +6,24 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from lfplatform.data.batch import Batch
 from lfplatform.data.sensor import SensorSpec
+from lfplatform.model.fusion import SweepFusion
 from lfplatform.model.warp import warp_to_current_frame
 
 
-class GatedFusion(nn.Module):
-    """Fusion interface of lfplatform: ``(in_channels, num_sweeps, sensor, **options)``, ``out_channels``,
-    ``forward(batch) -> (B, out_channels, H, W)``."""
+class GatedFusion(SweepFusion):
+    """Shared per-sweep CNN (``encode``), then per previous sweep: warp, gate, multiply (``warp_and_concatenate``).
+
+    Being a :class:`SweepFusion`, it streams: ``lfplatform predict`` encodes each sweep once and reuses it.
+
+    Args:
+        channels: F, kernels of each convolution.
+
+    out_channels = F (S+1) + S: current features, the S gated warped maps, then the S warp masks.
+    """
 
     def __init__(self, in_channels: int, num_sweeps: int, sensor: SensorSpec, channels: int = 16) -> None:
-        super().__init__()
-        self.num_sweeps = num_sweeps
-        self.register_buffer("beam_elevations", sensor.elevations(), persistent=False)
-        self.width = sensor.width
+        super().__init__(in_channels, num_sweeps, sensor)
         self.features = nn.Sequential(
             nn.Conv2d(in_channels, channels, 3, padding=1),
             nn.BatchNorm2d(channels),
@@ -29,24 +33,30 @@ class GatedFusion(nn.Module):
             nn.ReLU(inplace=True),
         )
         self.gate = nn.Conv2d(2 * channels + 1, 1, 3, padding=1)
+        self.feature_channels = channels
         self.out_channels = channels * num_sweeps + (num_sweeps - 1)
 
-    def forward(self, batch: Batch) -> torch.Tensor:
-        b, s, c, h, w = batch.images.shape
-        features = self.features(batch.images.reshape(b * s, c, h, w)).reshape(b, s, -1, h, w)
-        current = features[:, 0]
-        if s == 1:
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """(N, C, H, W) -> (N, F, H, W)."""
+        return self.features(images)
+
+    def warp_and_concatenate(
+        self,
+        current: torch.Tensor,
+        previous: torch.Tensor,
+        xyz: torch.Tensor,
+        valid: torch.Tensor,
+        sweep_to_current: torch.Tensor,
+    ) -> torch.Tensor:
+        """current (B, F, H, W), previous (B S, F, H, W) -> (B, F (S+1) + S, H, W)."""
+        b, _, h, w = current.shape
+        num_previous = previous.shape[0] // b
+        if num_previous == 0:
             return current
-        previous = features[:, 1:].reshape(b * (s - 1), -1, h, w)
         warped, mask = warp_to_current_frame(
-            previous,
-            batch.xyz[:, 1:].reshape(b * (s - 1), h, w, 3),
-            batch.valid[:, 1:].reshape(b * (s - 1), h, w),
-            batch.sweep_to_current[:, 1:].reshape(b * (s - 1), 4, 4),
-            self.beam_elevations,
-            self.width,
+            previous, xyz, valid, sweep_to_current, self.beam_elevations, w, self.elevation_limits
         )
-        repeated_current = current.unsqueeze(1).expand(-1, s - 1, -1, -1, -1).reshape_as(warped)
+        repeated_current = current.unsqueeze(1).expand(-1, num_previous, -1, -1, -1).reshape_as(warped)
         gate = torch.sigmoid(self.gate(torch.cat([repeated_current, warped, mask], dim=1)))
         gated = (gate * warped).reshape(b, -1, h, w)
-        return torch.cat([current, gated, mask.reshape(b, s - 1, h, w)], dim=1)
+        return torch.cat([current, gated, mask.reshape(b, num_previous, h, w)], dim=1)

@@ -1,4 +1,25 @@
-"""The interface every multi-sweep fusion strategy implements (registry ``FUSION``, config group ``fusion/``)."""
+"""The contract of a multi-sweep fusion strategy (registry ``FUSION``, config group ``fusion/``).
+
+:class:`Fusion` is what every fusion, builtin or plugin, subclasses. What the rest of lfplatform relies on:
+
+- construction ``cls(in_channels, num_sweeps, sensor, **options)`` (:func:`~lfplatform.model.network.build_network`
+  passes the config's options by name and checks them against the constructor's signature);
+- the attributes ``in_channels``, ``num_sweeps``, ``sensor``, ``out_channels`` (the backbone is built for it),
+  ``beam_elevations`` and ``elevation_limits`` (for warping into the current image);
+- ``forward(batch) -> (B, out_channels, H, W)``;
+- ``supports_streaming``: False for a fusion that must see all sweeps at once (``early``); streaming inference
+  then recomputes the whole network every frame.
+
+:class:`SweepFusion` is the base of fusions whose sweeps are encoded one by one with shared weights
+(``proposed``, ``late``, plugins such as ``gated``). Its ``forward`` composes three named steps, which
+streaming inference (:mod:`lfplatform.inference.streaming`) and the benchmark call one by one so that each
+sweep's encoding is computed once and reused over frames:
+
+1. :meth:`SweepFusion.encode`: one sweep's image -> its features, in its own image frame;
+2. :meth:`SweepFusion.transform_previous`: previous sweeps' features + their geometry -> transformed features
+   (identity by default);
+3. :meth:`SweepFusion.warp_and_concatenate`: current features + transformed previous features -> the fused map.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +31,8 @@ from torch import nn
 from lfplatform.data.batch import Batch
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.model.blocks import NetworkInputError, require_positive_int
-from lfplatform.model.warp import elevation_limits
+from lfplatform.model.runtime import is_channels_last
+from lfplatform.model.warp import elevation_limits, warp_to_current_frame
 
 
 class Fusion(nn.Module, abc.ABC):
@@ -30,6 +52,12 @@ class Fusion(nn.Module, abc.ABC):
     """
 
     out_channels: int
+
+    @property
+    def supports_streaming(self) -> bool:
+        """True when a sweep's contribution can be computed once and reused in later frames (see
+        :class:`SweepFusion`); False makes streaming inference recompute the whole network every frame."""
+        return False
 
     def __init__(self, in_channels: int, num_sweeps: int, sensor: SensorSpec, **options: object) -> None:
         super().__init__()
@@ -80,3 +108,102 @@ class Fusion(nn.Module, abc.ABC):
     @abc.abstractmethod
     def forward(self, batch: Batch) -> torch.Tensor:
         """Fused features (B, out_channels, H, W) in the current sweep's image frame."""
+
+
+class SweepFusion(Fusion):
+    """A fusion that encodes every sweep on its own, so that a sweep's encoding can be cached across frames.
+
+    Subclasses implement :meth:`encode` and set ``feature_channels`` (F, channels of one sweep's encoding) and
+    ``out_channels``; they may override :meth:`transform_previous` (a step that depends on the current pose)
+    and :meth:`warp_and_concatenate` (how the warped sweeps are combined). ``forward`` composes the three,
+    so the streaming path and the full path compute the same thing.
+    """
+
+    feature_channels: int
+
+    @property
+    def supports_streaming(self) -> bool:
+        return True
+
+    @abc.abstractmethod
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """Per-sweep features: images (N, C, H, W), each in its own image frame -> (N, F, H, W).
+
+        Must not mix the N sweeps (in eval mode): a sweep's features are cached and reused in later frames.
+        """
+
+    def transform_previous(
+        self, previous: torch.Tensor, xyz: torch.Tensor, valid: torch.Tensor, sweep_to_current: torch.Tensor
+    ) -> torch.Tensor:
+        """Previous sweeps' features before the warp; the identity unless a subclass transforms them.
+
+        Args:
+            previous: (N, F, H, W) encodings of N previous sweeps, each in its own image frame.
+            xyz: (N, H, W, 3), valid: (N, H, W), sweep_to_current: (N, 4, 4) of the same sweeps
+                (:meth:`Batch.previous_geometry`).
+
+        Returns:
+            (N, F, H, W).
+        """
+        return previous
+
+    def warp_and_concatenate(
+        self,
+        current: torch.Tensor,
+        previous: torch.Tensor,
+        xyz: torch.Tensor,
+        valid: torch.Tensor,
+        sweep_to_current: torch.Tensor,
+    ) -> torch.Tensor:
+        """Warp the previous sweeps' maps into the current image frame and concatenate them to the current one.
+
+        Args:
+            current: (B, F, H, W) current sweeps' features.
+            previous: (B S, F, H, W) transformed previous sweeps' features, sample by sample, sweep 1 (newest)
+                first within a sample.
+            xyz: (B S, H, W, 3), valid: (B S, H, W), sweep_to_current: (B S, 4, 4) of the previous sweeps.
+
+        Returns:
+            (B, F + S (F + 1), H, W): current features, then per previous sweep s = 1..S its warped features and
+            its warp mask. With NHWC (channels-last) maps the concatenation works on the NHWC view, so that no
+            reshape silently turns a map back into NCHW (a copy, then another one in the next convolution).
+        """
+        b, channels, h, w = current.shape
+        num_previous = previous.shape[0] // b
+        if num_previous == 0:
+            return current
+        warped, mask = warp_to_current_frame(
+            previous, xyz, valid, sweep_to_current, self.beam_elevations, w, self.elevation_limits
+        )
+        if not is_channels_last(previous):
+            per_sweep = torch.cat([warped, mask], dim=1).reshape(b, num_previous * (channels + 1), h, w)
+            return torch.cat([current, per_sweep], dim=1)
+        # NHWC: (B S, H, W, F + 1) -> (B, H, W, S (F + 1)), channels ordered sweep by sweep as above
+        per_sweep = torch.cat([warped.permute(0, 2, 3, 1), mask.permute(0, 2, 3, 1)], dim=-1)
+        per_sweep = per_sweep.unflatten(0, (b, num_previous)).permute(0, 2, 3, 1, 4).reshape(b, h, w, -1)
+        return torch.cat([current.permute(0, 2, 3, 1), per_sweep], dim=-1).permute(0, 3, 1, 2)
+
+    def forward(self, batch: Batch) -> torch.Tensor:
+        """batch (images (B, S+1, C, H, W), ...) -> (B, out_channels, H, W): encode every sweep (one batched
+        call over B (S+1) images), transform the previous ones, warp and concatenate."""
+        self.check_batch(batch)
+        b, s1, c, h, w = batch.images.shape
+        features = self.encode(batch.images.reshape(b * s1, c, h, w))  # (B (S+1), F, H, W)
+        if s1 == 1:
+            return features
+        current, previous = _split_current(features, b, s1)
+        xyz, valid, sweep_to_current = batch.previous_geometry()
+        previous = self.transform_previous(previous, xyz, valid, sweep_to_current)
+        return self.warp_and_concatenate(current, previous, xyz, valid, sweep_to_current)
+
+
+def _split_current(features: torch.Tensor, b: int, s1: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B (S+1), F, H, W) -> current (B, F, H, W), previous (B S, F, H, W); NHWC maps stay NHWC."""
+    _, channels, h, w = features.shape
+    current = features.unflatten(0, (b, s1))[:, 0]
+    if is_channels_last(features):
+        previous = features.permute(0, 2, 3, 1).unflatten(0, (b, s1))[:, 1:]
+        previous = previous.reshape(b * (s1 - 1), h, w, channels).permute(0, 3, 1, 2)
+    else:
+        previous = features.reshape(b, s1, channels, h, w)[:, 1:].reshape(b * (s1 - 1), channels, h, w)
+    return current, previous

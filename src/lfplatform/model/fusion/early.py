@@ -34,7 +34,8 @@ class EarlyFusion(Fusion):
         channels: kernels of each convolution (16 in the paper) and out_channels.
         layers: residual blocks of the CNN.
 
-    Input channels of the CNN: C + 3 S.
+    Input channels of the CNN: C + 3 S. Needs every sweep's raw points at once, so it does not support
+    streaming (``supports_streaming`` is False): streaming inference recomputes it every frame.
     """
 
     def __init__(
@@ -65,9 +66,7 @@ class EarlyFusion(Fusion):
         if num_previous == 0:
             return batch.images.new_zeros(b, 0, h, w)
         images = batch.images[:, 1:].reshape(b * num_previous, c, h, w)
-        xyz = batch.xyz[:, 1:].reshape(b * num_previous, h, w, 3)
-        valid = batch.valid[:, 1:].reshape(b * num_previous, h, w)
-        poses = batch.sweep_to_current[:, 1:].reshape(b * num_previous, 4, 4)
+        xyz, valid, poses = batch.previous_geometry()
         own_range = torch.linalg.vector_norm(xyz, dim=-1)
         current_range = torch.linalg.vector_norm(transform_points(xyz, poses), dim=-1)
         range_ratio = torch.where(own_range > 0, current_range / own_range.clamp_min(1e-6), 0.0)

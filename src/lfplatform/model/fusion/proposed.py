@@ -2,11 +2,13 @@
 
 Pipeline for a sample of S+1 sweeps (sweep 0 current):
 
-1. feature CNN, weights shared across sweeps, run on every sweep's own range image (batched over B*(S+1));
-2. ``proposed`` only: the transformer CNN, weights shared across sweeps, on each *previous* sweep's features
+1. ``encode``: feature CNN, weights shared across sweeps, run on every sweep's own range image (batched over
+   B*(S+1));
+2. ``transform_previous``, ``proposed`` only: the transformer CNN, weights shared across sweeps, on each *previous* sweep's features
    concatenated with its ego-motion features delta = R_theta^T [Delta^x_s, Delta^y_s] (batched over B*S);
-3. the previous sweeps' maps are warped into the current image frame (:func:`warp_to_current_frame`);
-4. output = concat(current features, then per previous sweep s = 1..S: warped features, warp mask).
+3. ``warp_and_concatenate``: the previous sweeps' maps are warped into the current image frame
+   (:func:`warp_to_current_frame`); output = concat(current features, then per previous sweep s = 1..S: warped
+   features, warp mask).
 
 The transformer runs on the previous sweeps only: the paper says "the extracted features from the previous
 sweeps are concatenated with the corresponding ego-motion features and passed into another CNN" and that the
@@ -18,13 +20,11 @@ from __future__ import annotations
 
 import torch
 
-from lfplatform.data.batch import Batch
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.geometry.projection import column_to_azimuth
 from lfplatform.model.blocks import NetworkInputError, require_positive_int, residual_stack
-from lfplatform.model.fusion.base import Fusion
+from lfplatform.model.fusion.base import SweepFusion
 from lfplatform.model.runtime import is_channels_last
-from lfplatform.model.warp import warp_to_current_frame
 from lfplatform.registry import FUSION
 
 EGO_MOTION_FRAMES = ("local", "global")
@@ -60,7 +60,7 @@ def ego_motion_features(
     return torch.stack([cos * delta_x + sin * delta_y, -sin * delta_x + cos * delta_y], dim=1)
 
 
-class SweepFeatureFusion(Fusion):
+class SweepFeatureFusion(SweepFusion):
     """Shared per-sweep feature CNN, optional shared transformer CNN, warp, concat.
 
     Args:
@@ -101,47 +101,26 @@ class SweepFeatureFusion(Fusion):
             if transformer_layers > 0 and has_previous
             else None
         )
+        self.feature_channels = channels
         self.out_channels = channels + (num_sweeps - 1) * (channels + 1)
 
-    def forward(self, batch: Batch) -> torch.Tensor:
-        """batch (images (B, S+1, C, H, W), ...) -> (B, out_channels, H, W)."""
-        self.check_batch(batch)
-        b, s1, c, h, w = batch.images.shape
-        images = batch.images.reshape(b * s1, c, h, w)
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """The shared feature CNN: (N, C, H, W) -> (N, channels, H, W)."""
         if is_channels_last(self.feature_net[0].conv1.weight):  # once here, not in each first convolution
             images = images.contiguous(memory_format=torch.channels_last)
-        features = self.feature_net(images)  # (B (S+1), F, H, W)
-        # With channels-last weights the maps are NHWC in memory; the splits and concatenations below then
-        # work on the NHWC view, so that no reshape silently turns a map back into NCHW (a copy, then another
-        # one in the next convolution). The values are the same either way.
-        nhwc = is_channels_last(features)
-        current = features.unflatten(0, (b, s1))[:, 0]
-        num_previous = s1 - 1
-        if num_previous == 0:
-            return current
-        if nhwc:
-            previous = features.permute(0, 2, 3, 1).unflatten(0, (b, s1))[:, 1:]
-            previous = previous.reshape(b * num_previous, h, w, self.channels).permute(0, 3, 1, 2)
-        else:
-            previous = features.reshape(b, s1, self.channels, h, w)[:, 1:].reshape(b * num_previous, self.channels, h, w)
-        xyz = batch.xyz[:, 1:].reshape(b * num_previous, h, w, 3)
-        valid = batch.valid[:, 1:].reshape(b * num_previous, h, w)
-        poses = batch.sweep_to_current[:, 1:].reshape(b * num_previous, 4, 4)
-        if self.transformer is not None:
-            ego = ego_motion_features(xyz, valid, poses, self.ego_motion_frame).to(previous.dtype)
-            if nhwc:
-                ego = ego.contiguous(memory_format=torch.channels_last)
-            previous = self.transformer(torch.cat([previous, ego], dim=1))
-        warped, mask = warp_to_current_frame(
-            previous, xyz, valid, poses, self.beam_elevations, w, self.elevation_limits
-        )
-        if not nhwc:
-            per_sweep = torch.cat([warped, mask], dim=1).reshape(b, num_previous * (self.channels + 1), h, w)
-            return torch.cat([current, per_sweep], dim=1)
-        # NHWC: (B S, H, W, F + 1) -> (B, H, W, S (F + 1)), channels ordered sweep by sweep as above
-        per_sweep = torch.cat([warped.permute(0, 2, 3, 1), mask.permute(0, 2, 3, 1)], dim=-1)
-        per_sweep = per_sweep.unflatten(0, (b, num_previous)).permute(0, 2, 3, 1, 4).reshape(b, h, w, -1)
-        return torch.cat([current.permute(0, 2, 3, 1), per_sweep], dim=-1).permute(0, 3, 1, 2)
+        return self.feature_net(images)
+
+    def transform_previous(
+        self, previous: torch.Tensor, xyz: torch.Tensor, valid: torch.Tensor, sweep_to_current: torch.Tensor
+    ) -> torch.Tensor:
+        """The transformer CNN on previous[n] concatenated with its ego-motion features (identity without a
+        transformer): (N, channels, H, W) -> (N, channels, H, W)."""
+        if self.transformer is None:
+            return previous
+        ego = ego_motion_features(xyz, valid, sweep_to_current, self.ego_motion_frame).to(previous.dtype)
+        if is_channels_last(previous):
+            ego = ego.contiguous(memory_format=torch.channels_last)
+        return self.transformer(torch.cat([previous, ego], dim=1))
 
 
 @FUSION.register("proposed")
