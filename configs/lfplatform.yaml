@@ -1,21 +1,27 @@
-# Primary config of the `lfplatform` command.
-# fusion, curriculum and head are deliberately NOT in this defaults list, so that `+fusion=proposed` works as
-# typed; the CLI fills in +fusion=proposed +curriculum=uncertainty +head=vehicle when they are not given.
+# Primary config of the `lfplatform` command. Every group is chosen as `group=NAME` (the CLI also takes
+# `+fusion=NAME`, `+curriculum=NAME`, `+head=NAME` and drops the +); sweeps use Hydra's syntax
+# (`-m fusion=choice(early,late)`, `fusion=glob(*)`, `seed=range(3)`).
 # _self_ comes first so that group configs (e.g. data=nuscenes setting its evaluation protocol) override the
-# values below; experiment configs come last and override everything.
+# values below; experiment configs come after the groups and override them, debug configs come last.
 defaults:
   - _self_
   - data: sim_small
   - model: small
+  - fusion: proposed
+  - curriculum: uncertainty
+  - head: vehicle
   - trainer: cpu
   - logger: wandb
+  - callbacks: default
   - experiment: null
+  - debug: null
 
 seed: 42
 # Checkpoint to start from: a path, or `last` for the newest last.ckpt under output_root (resume).
 ckpt_path: null
 # `fit` writes checkpoints/last.ckpt (the latest state) at every validation and at the end; set N to write it
-# every N optimiser steps as well. checkpoints/best-<step>.ckpt holds the lowest val/loss.
+# every N optimiser steps as well. checkpoints/best-<step>.ckpt holds the best validation by the headline AP
+# (callbacks.best_checkpoint.monitor, default val/AP/vehicle, mode max).
 checkpoint_every_n_steps: null
 # Where runs go: every run gets its own directory <output_root>/<run_name>.
 output_root: outputs
@@ -69,8 +75,11 @@ hydra:
       lfplatform: range-view LiDAR detection and motion forecasting (LaserFlow).
       Usage: lfplatform fit|validate|test|predict [overrides]   (see `lfplatform --help` for all commands)
     footer: |
-      Groups appended with +: fusion (+fusion=proposed|late|early|<plugin>), curriculum
-      (+curriculum=uncertainty|none|weight), head (+head=vehicle|multiclass); defaults filled in when omitted.
+      Choose a group with group=NAME, e.g. fusion=early (or +fusion=early: the CLI drops the + for the groups
+      above). Sweep with -m: fusion=choice(early,late), fusion=glob(*), seed=range(3).
+      Any Lightning Trainer argument: trainer.ARG=VALUE (e.g. trainer.fast_dev_run=true); debug=fdr runs
+      fast_dev_run on a tiny dataset. Loggers and callbacks are _target_ configs: logger.entity=TEAM,
+      logger.tags=[a,b], callbacks.best_checkpoint.monitor=val/loss callbacks.best_checkpoint.mode=min.
       Powered by Hydra (https://hydra.cc). Use --hydra-help to view Hydra specific help.
     template: |
       ${hydra.help.header}

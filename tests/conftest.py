@@ -50,7 +50,6 @@ def group_config(group: str, name: str) -> dict:
 def _wandb_disabled(monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "disabled")
     monkeypatch.delenv("LFPLATFORM_COMMAND", raising=False)
-    monkeypatch.delenv("LFPLATFORM_FILLED_DEFAULTS", raising=False)
 
 
 @pytest.fixture(scope="session")
@@ -63,7 +62,6 @@ def run_cli(args: list[str], cwd: Path, cache: Path, timeout: float = 600, env: 
     """Run the installed `lfplatform` command in a subprocess; returns the CompletedProcess."""
     full_env = {**os.environ, "WANDB_MODE": "disabled", "LFPLATFORM_CACHE": str(cache), **(env or {})}
     full_env.pop("LFPLATFORM_COMMAND", None)
-    full_env.pop("LFPLATFORM_FILLED_DEFAULTS", None)
     return subprocess.run(
         [LFPLATFORM, *args], cwd=cwd, env=full_env, capture_output=True, text=True, timeout=timeout
     )

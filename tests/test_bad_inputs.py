@@ -67,13 +67,13 @@ def cli(tmp_path, monkeypatch, capfd, dataset_cache):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("LFPLATFORM_CACHE", str(dataset_cache))
     monkeypatch.setenv("WANDB_MODE", "disabled")
-    for name in ("HYDRA_FULL_ERROR", "LFPLATFORM_VERBOSE", "LFPLATFORM_COMMAND", "LFPLATFORM_FILLED_DEFAULTS"):
+    for name in ("HYDRA_FULL_ERROR", "LFPLATFORM_VERBOSE", "LFPLATFORM_COMMAND"):
         monkeypatch.setenv(name, "")  # so that what main() sets is undone after the test
         monkeypatch.delenv(name)
     monkeypatch.setattr(sys, "argv", ["lfplatform"])
 
     def run(args: list[str]) -> Result:
-        for name in ("LFPLATFORM_COMMAND", "LFPLATFORM_FILLED_DEFAULTS", "LFPLATFORM_VERBOSE"):
+        for name in ("LFPLATFORM_COMMAND", "LFPLATFORM_VERBOSE"):
             os.environ.pop(name, None)
         capfd.readouterr()
         code, handlers = 0, logging.root.handlers[:]
@@ -128,7 +128,7 @@ CONFIG_CASES = [
      ["model.loss.cls_normalizer must be one of valid, foreground"]),
     ("model.loss.object_weight=points", [*FIT, "model.loss.object_weight=points"],
      ["model.loss.object_weight must be one of object, capped, pixel"]),
-    ("model/loss=nope", [*FIT, "model/loss=nope"], ["model/loss/nope", "cpu"]),
+    ("model/loss=nope", [*FIT, "model/loss=nope"], ["unknown model/loss 'nope'", "cpu"]),
     ("evaluation.headline_level=LEVEL_3", [*FIT, "evaluation.headline_level=LEVEL_3"],
      ["evaluation.headline_level must name one of evaluation.levels"]),
     ("curriculum.anneal_fraction=0", [*FIT, "curriculum.anneal_fraction=0"], ["anneal_fraction must lie in (0, 1]"]),
@@ -689,11 +689,13 @@ def test_a_trained_run_loads_safely_and_refuses_damaged_or_mismatched_checkpoint
 
 
 def test_metrics_files_are_strict_json():
-    from lfplatform.training.commands import strict_json
+    from lfplatform.json_values import strict_json
 
     text = strict_json({"AP/vehicle": float("nan"), "l2": float("inf"), "n": 3, "t": torch.tensor(0.5), "x": [float("-inf")]})
     assert json.loads(text, parse_constant=lambda name: pytest.fail(f"bare {name}")) == {
         "AP/vehicle": None, "l2": None, "n": 3, "t": 0.5, "x": [None]}
+    with pytest.raises(TypeError, match="cannot write a object to JSON"):
+        strict_json({"x": object()})
 
 
 # ---------------------------------------------------------------------------------------------- paths that escape
@@ -729,12 +731,12 @@ def test_evaluation_uses_the_checkpoints_data_unless_the_command_line_chooses_da
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf
 
-    from lfplatform.cli import _config_dir
+    from lfplatform import configs_dir
     from lfplatform.training.commands import data_chosen, model_config_for
 
     GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=_config_dir(), version_base="1.3"):
-        cfg = compose(config_name="lfplatform", overrides=["+fusion=proposed", "+curriculum=uncertainty", "+head=vehicle"])
+    with initialize_config_dir(config_dir=configs_dir(), version_base="1.3"):
+        cfg = compose(config_name="lfplatform")
     GlobalHydra.instance().clear()
     trained = OmegaConf.to_container(cfg, resolve=True)
     trained["data"]["source"].update(seed=99, cache_dir="/the/training/machine")

@@ -82,7 +82,7 @@ def test_fit_resume_validate_test_predict(tmp_path, dataset_cache):
                   env={"WANDB_MODE": "offline"})
     assert fit.returncode == 0, fit.stdout[-3000:] + fit.stderr[-3000:]
     output = fit.stdout + fit.stderr
-    assert "filled in defaults: +fusion=proposed +curriculum=uncertainty +head=vehicle" in output
+    assert "network: fusion=proposed curriculum=uncertainty head=vehicle" in output
     run_dir = tmp_path / "outputs" / "first"
     assert f"run directory: {run_dir.resolve()}" in fit.stdout.replace("\n", "")
     assert (run_dir / ".hydra" / "config.yaml").is_file()

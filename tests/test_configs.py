@@ -7,10 +7,9 @@ from omegaconf import OmegaConf
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
-from lfplatform.cli import _config_dir
+from lfplatform import configs_dir
 
-CONFIG_DIR = Path(_config_dir())
-BASE = ["+fusion=proposed", "+curriculum=uncertainty", "+head=vehicle"]
+CONFIG_DIR = Path(configs_dir())
 
 
 def _options(group: str) -> list[str]:
@@ -24,31 +23,52 @@ def _compose(overrides: list[str]):
 
 
 @pytest.mark.parametrize(
-    "group", ["data", "model", "trainer", "logger", "experiment", "fusion", "curriculum", "head", "hydra/launcher"]
+    "group", ["data", "model", "trainer", "logger", "callbacks", "experiment", "debug", "fusion", "curriculum", "head",
+              "hydra/launcher"]
 )
 def test_every_option_composes(group):
     options = _options(group)
     assert options, f"config group {group} is empty"
     for option in options:
-        appended = group in ("fusion", "curriculum", "head")
-        base = [o for o in BASE if not o.startswith(f"+{group}=")]
-        override = f"+{group}={option}" if appended else f"{group}={option}"
-        cfg = _compose(base + [override])
+        cfg = _compose([f"{group}={option}"])
         job = {k: v for k, v in cfg.items() if k != "hydra"}
         resolved = OmegaConf.to_container(OmegaConf.create(job), resolve=not (group == "data" and option in ("mcap", "nuscenes")))
         assert resolved["fusion"]["name"] and resolved["head"]["name"] and resolved["curriculum"]["name"]
-        if appended:
+        if group in ("fusion", "curriculum", "head"):
             assert cfg[group]["name"] == option
 
 
 def test_experiment_selects_paper_presets():
-    cfg = _compose(BASE + ["experiment=paper_atg4d"])
+    cfg = _compose(["experiment=paper_atg4d"])
     assert cfg.model.backbone.channels == 64
     assert cfg.data.sensor == "hdl64e"
     assert cfg.trainer.accelerator == "gpu"
 
 
 def test_slurm_launcher_follows_trainer_devices():
-    cfg = _compose(BASE + ["hydra/launcher=slurm", "trainer=ddp", "trainer.devices=4", "trainer.num_nodes=2"])
+    cfg = _compose(["hydra/launcher=slurm", "trainer=ddp", "trainer.devices=4", "trainer.num_nodes=2"])
     assert cfg.hydra.launcher.tasks_per_node == 4
     assert cfg.hydra.launcher.nodes == 2
+
+
+def test_network_groups_are_in_the_defaults_list():
+    cfg = _compose([])
+    assert (cfg.fusion.name, cfg.curriculum.name, cfg.head.name) == ("proposed", "uncertainty", "vehicle")
+    assert cfg.hydra.runtime.choices.fusion == "proposed"
+    assert _compose(["fusion=early", "head=multiclass"]).fusion.name == "early"
+
+
+def test_loggers_and_callbacks_are_target_configs_with_settable_arguments():
+    cfg = _compose(["logger.entity=team", "logger.tags=[a,b]", "callbacks.best_checkpoint.monitor=val/loss"])
+    assert cfg.logger._target_ == "lightning.pytorch.loggers.WandbLogger"
+    assert cfg.logger.entity == "team" and list(cfg.logger.tags) == ["a", "b"]
+    assert cfg.callbacks.best_checkpoint.monitor == "val/loss"
+    default = _compose([]).callbacks.best_checkpoint
+    assert (default.monitor, default.mode) == ("val/AP/vehicle", "max")  # the headline AP, not val/loss
+    assert _compose(["logger=csv"]).logger in (None, {})
+
+
+def test_debug_fdr_is_a_fast_dev_run_on_a_tiny_dataset():
+    cfg = _compose(["debug=fdr"])
+    assert cfg.trainer.fast_dev_run is True
+    assert cfg.data.source.num_scenes.train <= 2 and cfg.model.backbone.channels <= 8

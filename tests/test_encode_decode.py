@@ -5,7 +5,7 @@ import torch
 
 from lfplatform.decode.nms import NmsInputError, batched_rotated_nms, rotated_nms
 from lfplatform.decode.postprocess import DetectionInputError, detect_objects
-from lfplatform.decode.trajectories import encode_trajectories, wrap_half_turn
+from lfplatform.geometry.trajectories import encode_trajectories, wrap_half_turn
 from lfplatform.geometry.boxes import rotation_2d
 from lfplatform.geometry.iou import bev_iou
 from lfplatform.model.outputs import HeadOutput

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 
 from lfplatform.curriculum import NoCurriculum, UncertaintyCurriculum
 from lfplatform.data.batch import Batch
-from lfplatform.decode.trajectories import decode_trajectories, encode_trajectories
+from lfplatform.geometry.trajectories import decode_trajectories, encode_trajectories
 from lfplatform.geometry.boxes import rotation_2d
 from lfplatform.losses import LaserFlowLoss, LossInputError, focal_loss, laplace_kl, trajectory_loss
 from lfplatform.model.outputs import HeadOutput

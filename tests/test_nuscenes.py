@@ -22,7 +22,7 @@ from omegaconf import OmegaConf
 pytest.importorskip("nuscenes.nuscenes")
 from pyquaternion import Quaternion  # noqa: E402  (a nuscenes-devkit dependency)
 
-from lfplatform.cli import _config_dir  # noqa: E402
+from lfplatform import configs_dir  # noqa: E402
 from lfplatform.data import Batch, LaserFlowDataModule  # noqa: E402
 from lfplatform.data.range_image import build_range_image  # noqa: E402
 from lfplatform.data.samples import SampleBuilder  # noqa: E402
@@ -314,12 +314,12 @@ def test_errors(dataset, tmp_path):
 
 def _compose(overrides: list[str]):
     GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=_config_dir(), version_base="1.3"):
+    with initialize_config_dir(config_dir=configs_dir(), version_base="1.3"):
         return compose(config_name="lfplatform", overrides=overrides)
 
 
 def test_data_config_builds_a_datamodule_that_yields_batches(dataset):
-    cfg = _compose(["+fusion=proposed", "+curriculum=uncertainty", "+head=vehicle", "data=nuscenes",
+    cfg = _compose(["data=nuscenes",
                     f"data.root={dataset}", f"data.version={VERSION}", "data.num_workers=0",
                     "data.batch_size=2"])
     assert RegionOfInterest.from_config(cfg.evaluation.roi) == RegionOfInterest.rectangle(100.0, 100.0)

@@ -18,7 +18,8 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 
-from lfplatform.cli import _config_dir, normalise_overrides
+from lfplatform import configs_dir
+from lfplatform.cli import hydra_overrides
 from lfplatform.decode.zero_motion import apply_forecast, hold_still
 from lfplatform.evaluation.tables import write_results
 from lfplatform.metrics import ForecastL2AtRecall
@@ -36,8 +37,8 @@ PAPER_ROWS = {
 
 def _compose(overrides: list[str]):
     GlobalHydra.instance().clear()
-    normalised, _ = normalise_overrides(overrides)
-    with initialize_config_dir(config_dir=_config_dir(), version_base="1.3"):
+    normalised = hydra_overrides(overrides)  # study rows are CLI overrides (+fusion=early)
+    with initialize_config_dir(config_dir=configs_dir(), version_base="1.3"):
         return compose(config_name="lfplatform", overrides=normalised)
 
 

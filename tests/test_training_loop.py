@@ -9,7 +9,7 @@ from torch.utils.data import DataLoader
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
-from lfplatform.cli import _config_dir
+from lfplatform import configs_dir
 from lfplatform.curriculum.callback import AlphaAnnealing
 from lfplatform.training import commands
 
@@ -32,10 +32,10 @@ SMALL_PRESET = [
 
 def _build(curriculum: str, cache):
     GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=_config_dir(), version_base="1.3"):
+    with initialize_config_dir(config_dir=configs_dir(), version_base="1.3"):
         cfg = compose(
             config_name="lfplatform",
-            overrides=["+fusion=proposed", f"+curriculum={curriculum}", "+head=vehicle", *SMALL_PRESET,
+            overrides=[f"curriculum={curriculum}", *SMALL_PRESET,
                        f"data.source.cache_dir={cache}"],
         )
     datamodule = commands.build_datamodule(cfg)

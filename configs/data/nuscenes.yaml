@@ -1,7 +1,7 @@
 # @package _global_
 # nuScenes through nuscenes-devkit (pip install 'lfplatform[nuscenes]'): LIDAR_TOP, HDL-32E, 32 x 1024, 20 Hz.
 #   lfplatform fit data=nuscenes data.root=/path/to/nuscenes data.version=v1.0-trainval \
-#     +fusion=proposed +curriculum=uncertainty
+#     fusion=proposed curriculum=uncertainty
 # Selecting this data config also sets the paper's nuScenes evaluation protocol (100 x 100 m RoI, forecasts at
 # 60 % recall and 0.5 IoU). Samples sit on the 2 Hz keyframes (the only labelled sweeps); see docs/data.md.
 data:

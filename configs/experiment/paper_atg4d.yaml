@@ -1,6 +1,6 @@
 # @package _global_
 # Paper-size run on the simulated 64-beam sensor (ATG4D-like), on a GPU:
-#   lfplatform fit experiment=paper_atg4d +fusion=proposed +curriculum=uncertainty
+#   lfplatform fit experiment=paper_atg4d fusion=proposed curriculum=uncertainty
 defaults:
   - override /data: sim_hdl64e
   - override /model: paper

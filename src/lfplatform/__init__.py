@@ -13,3 +13,12 @@ __version__ = "0.1.0"
 OMP_WAIT_POLICY_SET = _os.environ.get("LFPLATFORM_OMP_PASSIVE", "1") != "0" and "OMP_WAIT_POLICY" not in _os.environ
 if OMP_WAIT_POLICY_SET:
     _os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+
+
+def configs_dir() -> str:
+    """The folder of lfplatform's Hydra configs: the primary config ``lfplatform.yaml`` and its groups."""
+    from pathlib import Path
+
+    import lfplatform.configs
+
+    return str(Path(lfplatform.configs.__file__).resolve().parent)

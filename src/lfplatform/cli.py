@@ -22,21 +22,18 @@ import sys
 import traceback
 from pathlib import Path
 
+from lfplatform import configs_dir
 from lfplatform.errors import USER_ERROR_EXIT_CODE, UserError, one_line
 
 COMMAND_ENV = "LFPLATFORM_COMMAND"
 VERBOSE_ENV = "LFPLATFORM_VERBOSE"
 HYDRA_COMMANDS = ("fit", "validate", "test", "predict", "data")
 COMMANDS = HYDRA_COMMANDS + ("plugins", "bench", "ablate")
-# Config groups that are not in the primary defaults list (so that ``+fusion=...`` works as typed) and the
-# choice filled in when the user gives none.
-APPENDED_GROUPS = {"fusion": "proposed", "curriculum": "uncertainty", "head": "vehicle"}
-
 USAGE = """\
 usage: lfplatform COMMAND [hydra overrides ...] [--verbose]
 
 commands:
-  fit            train (default: +fusion=proposed +curriculum=uncertainty +head=vehicle on simulated data)
+  fit            train (default: fusion=proposed curriculum=uncertainty head=vehicle on simulated data)
   validate       evaluate a checkpoint on the validation split (ckpt_path=...)
   test           evaluate a checkpoint on the test split (ckpt_path=...)
   predict        run a checkpoint over a split and write its detections and forecasts
@@ -47,7 +44,9 @@ commands:
   bench          measure latency per stage, streaming vs full, throughput, FLOP/s, RV vs BEV range scaling
                  (`lfplatform bench --help` for its options)
 
-Overrides use Hydra syntax, e.g. `lfplatform fit +fusion=early trainer.max_steps=100`; `-m` runs sweeps.
+Overrides use Hydra syntax, e.g. `lfplatform fit fusion=early trainer.max_steps=100` (`+fusion=early` works too);
+`-m` runs sweeps (`lfplatform fit -m 'fusion=choice(early,late)'`); `trainer.ARG=VALUE` sets any Lightning
+Trainer argument; `debug=fdr` is a fast_dev_run on a tiny dataset.
 `lfplatform fit --help` shows the config groups; `--cfg job` prints the composed config.
 A mistake in what you typed or gave prints one line and exits with code 2; `--verbose` adds the traceback.
 """
@@ -55,53 +54,56 @@ A mistake in what you typed or gave prints one line and exits with code 2; `--ve
 log = logging.getLogger("lfplatform")
 
 
-def _config_dir() -> str:
-    import lfplatform.configs
-
-    return str(Path(lfplatform.configs.__file__).resolve().parent)
-
-
-def _group_options(group: str) -> list[str]:
-    """Config names available in a group, from lfplatform's configs and installed plugins."""
-    from hydra_plugins.lfplatform_searchpath.lfplatform_searchpath import plugin_config_folders
-
-    folders = [Path(_config_dir())] + [folder for _, folder in plugin_config_folders()]
-    names = {p.stem for folder in folders for p in (folder / group).glob("*.yaml")}
-    return sorted(names)
+# study/ still imports this name; lfplatform.configs_dir is the public one (imported from the package, it makes
+# no cli <-> study import circle).
+_config_dir = configs_dir
 
 
-_GROUP_OVERRIDE = re.compile(r"^(?P<prefix>[+~]*)(?P<group>[A-Za-z_]+)=(?P<value>.*)$")
+def _defaults_list_groups() -> set[str]:
+    """The config groups chosen in the defaults list of configs/lfplatform.yaml (data, model, fusion, ...)."""
+    from omegaconf import OmegaConf
+
+    defaults = OmegaConf.load(Path(configs_dir()) / "lfplatform.yaml").get("defaults", [])
+    return {key for entry in defaults if not isinstance(entry, str) for key in entry}
 
 
-def normalise_overrides(overrides: list[str], fill: bool = True) -> tuple[list[str], list[str]]:
-    """Spell appended groups with ``+`` (``fusion=early`` means ``+fusion=early``), check their values
-    against the available configs, and (with ``fill``) fill in the groups the user left out.
+_ADDED_GROUP = re.compile(r"^\+(?P<group>[A-Za-z_]+)=")
+_TRAINER_ARGUMENT = re.compile(r"^trainer\.(?P<argument>[A-Za-z_]+)=")
 
-    Returns the new override list and the overrides that were filled in.
+
+def _trainer_arguments() -> set[str]:
+    import inspect
+
+    import lightning
+
+    return set(inspect.signature(lightning.Trainer.__init__).parameters) - {"self"}
+
+
+def hydra_overrides(args: list[str]) -> list[str]:
+    """The command line as Hydra takes it.
+
+    - ``+group=NAME`` for a group in the defaults list becomes ``group=NAME`` (Hydra refuses to append a group
+      that is already chosen), so ``+fusion=early`` works as typed, sweeps (``+fusion=choice(early,late)``)
+      included;
+    - ``trainer.ARG=VALUE`` for a Lightning Trainer argument becomes ``++trainer.ARG=VALUE`` (set or add), so
+      that any Trainer argument can be set without knowing whether the trainer config lists it.
+
+    Anything else is passed on unchanged; Hydra checks the choices and keys.
     """
-    groups = {p.name for p in Path(_config_dir()).iterdir() if p.is_dir() and p.name != "hydra"} | set(APPENDED_GROUPS)
-    result, seen = [], set()
-    for item in overrides:
-        match = _GROUP_OVERRIDE.match(item)
-        if not match or match["group"] not in groups or "~" in match["prefix"]:
-            result.append(item)
-            continue
-        group, value = match["group"], match["value"]
-        available = _group_options(group)
-        spelling = f"+{group}=NAME" if group in APPENDED_GROUPS else f"{group}=NAME"
-        for choice in filter(None, value.split(",")):
-            if choice not in available:
-                raise UserError(f"unknown {group} '{choice}'; available: {', '.join(available)} (use {spelling})")
-        if group in APPENDED_GROUPS:
-            seen.add(group)
-            result.append(f"+{group}={value}")
-        else:
-            result.append(item)
-    filled = [f"+{group}={default}" for group, default in APPENDED_GROUPS.items() if group not in seen and fill]
-    # Hydra's argparse takes the overrides as one positional run: put the filled ones next to the user's.
-    positions = [i for i, item in enumerate(result) if "=" in item and not item.startswith("-")]
-    at = positions[-1] + 1 if positions else 0
-    return result[:at] + filled + result[at:], filled
+    groups = _defaults_list_groups()
+    trainer_arguments: set[str] | None = None
+    result = []
+    for item in args:
+        added = _ADDED_GROUP.match(item)
+        trainer = _TRAINER_ARGUMENT.match(item)
+        if added and added["group"] in groups:
+            item = item[1:]
+        elif trainer:
+            trainer_arguments = _trainer_arguments() if trainer_arguments is None else trainer_arguments
+            if trainer["argument"] in trainer_arguments:
+                item = f"++{item}"
+        result.append(item)
+    return result
 
 
 _RUN_NAME = re.compile(r"^\+*run_name=(?P<value>.*)$")
@@ -145,7 +147,7 @@ def _run_hydra(command: str) -> None:
 
     failed: list[BaseException] = []
 
-    @hydra.main(config_path=_config_dir(), config_name="lfplatform", version_base="1.3")
+    @hydra.main(config_path=configs_dir(), config_name="lfplatform", version_base="1.3")
     def app(cfg: DictConfig) -> None:
         from lfplatform.training import commands
 
@@ -178,8 +180,12 @@ def user_error_message(error: BaseException) -> str | None:
         return (f"{error.strerror or error}{where}; free space, fix the permissions, or point output_root / "
                 "LFPLATFORM_CACHE / out= elsewhere")
     if "hydra" in sys.modules:
-        from hydra.errors import CompactHydraException
+        from hydra.errors import CompactHydraException, MissingConfigException
 
+        missing = getattr(error, "missing_cfg_file", None) or ""
+        if isinstance(error, MissingConfigException) and error.options and "/" in missing:
+            group, name = missing.rsplit("/", 1)
+            return f"unknown {group} '{name}'; available: {', '.join(error.options)} (use {group}=NAME)"
         if isinstance(error, CompactHydraException):
             unknown = re.match(r"Could not override '([^']+)'", str(error))
             hint = _unknown_key_hint(unknown[1]) if unknown else ""
@@ -215,7 +221,7 @@ def _unknown_key_hint(key: str) -> str:
               and item.lstrip("+~").split("=", 1)[0] != key]
     try:
         GlobalHydra.instance().clear()
-        with initialize_config_dir(config_dir=_config_dir(), version_base="1.3"):
+        with initialize_config_dir(config_dir=configs_dir(), version_base="1.3"):
             config = compose(config_name="lfplatform", overrides=others)
         where, missing, hint = near_keys(config, key)
     except Exception:  # a sweep, or another error in the overrides: keep Hydra's message
@@ -279,11 +285,8 @@ def _main(args: list[str]) -> None:
         args.pop(0)
         command = "data generate"
 
-    # `data generate` uses only the data group: its choices are checked, no network groups filled in.
-    overrides, filled = normalise_overrides(args, fill=command != "data generate")
+    overrides = hydra_overrides(args)
     check_run_name(overrides)
-    if filled and "--help" not in overrides and "--cfg" not in " ".join(overrides):
-        os.environ["LFPLATFORM_FILLED_DEFAULTS"] = " ".join(filled)
     sys.argv = [sys.argv[0]] + overrides
     _run_hydra(command)
 

@@ -16,9 +16,9 @@ from hydra.plugins.search_path_plugin import SearchPathPlugin
 
 
 def _is_lfplatform_app(search_path: ConfigSearchPath) -> bool:
-    import lfplatform.configs
+    from lfplatform import configs_dir
 
-    ours = str(Path(lfplatform.configs.__file__).resolve().parent)
+    ours = configs_dir()
     return any(
         element.provider == "main" and element.path.replace("file://", "").rstrip("/") == ours
         for element in search_path.get_path()

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
+from typing import Any
 
 import torch
 
@@ -41,6 +43,46 @@ class Batch:
     frame_id: list[str] = field(default_factory=list)
     channel_names: tuple[str, ...] = ("range", "intensity", "valid")
     box_points: torch.Tensor | None = None
+
+    @classmethod
+    def from_samples(
+        cls, samples: Sequence[Mapping[str, Any]], channel_names: Sequence[str], time_steps: int
+    ) -> "Batch":
+        """Stack B samples into a Batch, padding objects to the largest K (padding: box_class 0, invalid).
+
+        Args:
+            samples: dicts of one sample each (:meth:`lfplatform.data.samples.SampleBuilder.build`): images
+                (S+1, C, H, W), xyz (S+1, H, W, 3), valid (S+1, H, W), sweep_to_current (S+1, 4, 4), cls and
+                obj_index (H, W), boxes (K, T+1, 5), box_valid (K, T+1), box_class (K,), box_points (K,), frame_id.
+            channel_names: names of the C input channels.
+            time_steps: T+1 (the padded boxes' second dimension).
+        """
+        max_objects = max(int(sample["box_class"].shape[0]) for sample in samples)
+        batch_size = len(samples)
+        boxes = torch.zeros(batch_size, max_objects, time_steps, 5, dtype=torch.float32)
+        box_valid = torch.zeros(batch_size, max_objects, time_steps, dtype=torch.bool)
+        box_class = torch.zeros(batch_size, max_objects, dtype=torch.int64)
+        box_points = torch.zeros(batch_size, max_objects, dtype=torch.int64)
+        for b, sample in enumerate(samples):
+            k = int(sample["box_class"].shape[0])
+            boxes[b, :k] = sample["boxes"]
+            box_valid[b, :k] = sample["box_valid"]
+            box_class[b, :k] = sample["box_class"]
+            box_points[b, :k] = sample["box_points"]
+        return cls(
+            images=torch.stack([s["images"] for s in samples]),
+            xyz=torch.stack([s["xyz"] for s in samples]),
+            valid=torch.stack([s["valid"] for s in samples]),
+            sweep_to_current=torch.stack([s["sweep_to_current"] for s in samples]),
+            cls=torch.stack([s["cls"] for s in samples]),
+            obj_index=torch.stack([s["obj_index"] for s in samples]),
+            boxes=boxes,
+            box_valid=box_valid,
+            box_class=box_class,
+            frame_id=[s["frame_id"] for s in samples],
+            channel_names=tuple(channel_names),
+            box_points=box_points,
+        )
 
     @property
     def batch_size(self) -> int:

@@ -300,30 +300,5 @@ class SampleBuilder:
         """Stack samples into a Batch, padding objects to the largest K (padding: box_class 0, invalid)."""
         if not samples:
             raise SampleError("cannot collate an empty list of samples")
-        max_objects = max(int(sample["box_class"].shape[0]) for sample in samples)
-        batch_size = len(samples)
-        boxes = torch.zeros(batch_size, max_objects, self.time_steps, 5, dtype=torch.float32)
-        box_valid = torch.zeros(batch_size, max_objects, self.time_steps, dtype=torch.bool)
-        box_class = torch.zeros(batch_size, max_objects, dtype=torch.int64)
-        box_points = torch.zeros(batch_size, max_objects, dtype=torch.int64)
-        for b, sample in enumerate(samples):
-            k = int(sample["box_class"].shape[0])
-            boxes[b, :k] = sample["boxes"]
-            box_valid[b, :k] = sample["box_valid"]
-            box_class[b, :k] = sample["box_class"]
-            box_points[b, :k] = sample["box_points"]
-        return Batch(
-            images=torch.stack([s["images"] for s in samples]),
-            xyz=torch.stack([s["xyz"] for s in samples]),
-            valid=torch.stack([s["valid"] for s in samples]),
-            sweep_to_current=torch.stack([s["sweep_to_current"] for s in samples]),
-            cls=torch.stack([s["cls"] for s in samples]),
-            obj_index=torch.stack([s["obj_index"] for s in samples]),
-            boxes=boxes,
-            box_valid=box_valid,
-            box_class=box_class,
-            frame_id=[s["frame_id"] for s in samples],
-            channel_names=self.channel_names,
-            box_points=box_points,
-        )
+        return Batch.from_samples(samples, self.channel_names, self.time_steps)
 

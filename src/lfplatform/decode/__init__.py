@@ -1,1 +1,2 @@
-"""From per-pixel network outputs to objects: trajectory decoding, clustering, NMS."""
+"""From per-pixel network outputs to objects: clustering, NMS (the trajectory coding they use is
+:mod:`lfplatform.geometry.trajectories`, shared with the loss)."""

@@ -23,7 +23,7 @@ import torch
 
 from lfplatform.decode.clustering import mean_shift_cluster
 from lfplatform.decode.nms import batched_rotated_nms
-from lfplatform.decode.trajectories import decode_trajectories, wrap_half_turn
+from lfplatform.geometry.trajectories import decode_trajectories, wrap_half_turn
 from lfplatform.model.outputs import HeadOutput
 
 

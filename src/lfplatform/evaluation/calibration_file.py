@@ -11,16 +11,7 @@ from typing import Any, Mapping
 import torch
 
 from lfplatform.atomic_files import write_text_atomic
-
-
-def _plain(value: Any) -> Any:
-    if torch.is_tensor(value):
-        value = value.detach().cpu().tolist()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, list):
-        return [_plain(item) for item in value]
-    return value
+from lfplatform.json_values import strict_json
 
 
 def _restore(value: Any) -> Any:
@@ -32,11 +23,10 @@ def _restore(value: Any) -> Any:
 def write_calibration(path: str | os.PathLike, calibration: Mapping[str, Any], time_step: float) -> Path:
     """Write ``TrajectoryCalibration.compute()`` ("expected" (K,), "observed" (2, S, K), "num_samples" (S,),
     "miscalibration") and the seconds per step, atomically; NaN is stored as null."""
-    payload = {key: _plain(value) for key, value in calibration.items()}
-    payload["time_step"] = float(time_step)
+    payload = {**calibration, "time_step": float(time_step)}
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(target, json.dumps(payload) + "\n")
+    write_text_atomic(target, strict_json(payload) + "\n")
     return target
 
 

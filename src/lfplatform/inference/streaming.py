@@ -123,7 +123,8 @@ def batch_from_sweeps(
     ``num_sweeps`` by repeating the oldest sweep.
 
     Shapes: images (1, S+1, C, H, W), xyz (1, S+1, H, W, 3), valid (1, S+1, H, W), sweep_to_current
-    (1, S+1, 4, 4); targets are empty (cls 0, obj_index -1, K = 0 objects, one time step).
+    (1, S+1, 4, 4); targets are empty (cls 0, obj_index -1, K = 0 objects, one time step), frame_id "".
+    Collated by :meth:`Batch.from_samples`, as training batches are.
     """
     if not sweeps:
         raise StreamingError("batch_from_sweeps needs at least the current sweep")
@@ -131,19 +132,20 @@ def batch_from_sweeps(
         raise StreamingError(f"got {len(sweeps)} sweeps for num_sweeps={num_sweeps}; pass the newest {num_sweeps}")
     history = _padded_history(sweeps, num_sweeps)
     _, h, w = history[0].images.shape
-    return Batch(
-        images=torch.stack([s.images for s in history]).unsqueeze(0).to(device),
-        xyz=torch.stack([s.xyz for s in history]).unsqueeze(0).to(device),
-        valid=torch.stack([s.valid for s in history]).unsqueeze(0).to(device),
-        sweep_to_current=sweep_to_current_poses([s.sensor_to_world for s in history]).unsqueeze(0).to(device),
-        cls=torch.zeros(1, h, w, dtype=torch.int64, device=device),
-        obj_index=torch.full((1, h, w), -1, dtype=torch.int64, device=device),
-        boxes=torch.zeros(1, 0, 1, 5, device=device),
-        box_valid=torch.zeros(1, 0, 1, dtype=torch.bool, device=device),
-        box_class=torch.zeros(1, 0, dtype=torch.int64, device=device),
-        frame_id=[],
-        channel_names=tuple(channel_names),
-    )
+    sample = {
+        "images": torch.stack([s.images for s in history]),
+        "xyz": torch.stack([s.xyz for s in history]),
+        "valid": torch.stack([s.valid for s in history]),
+        "sweep_to_current": sweep_to_current_poses([s.sensor_to_world for s in history]),
+        "cls": torch.zeros(h, w, dtype=torch.int64),
+        "obj_index": torch.full((h, w), -1, dtype=torch.int64),
+        "boxes": torch.zeros(0, 1, 5),
+        "box_valid": torch.zeros(0, 1, dtype=torch.bool),
+        "box_class": torch.zeros(0, dtype=torch.int64),
+        "box_points": torch.zeros(0, dtype=torch.int64),
+        "frame_id": "",
+    }
+    return Batch.from_samples([sample], channel_names, time_steps=1).to(device)
 
 
 def transform_previous_features(

@@ -32,9 +32,9 @@ import math
 import torch
 
 from lfplatform.data.batch import Batch
-from lfplatform.decode.trajectories import decode_trajectories
 from lfplatform.geometry.boxes import box_corners, rotation_2d
 from lfplatform.geometry.projection import spherical_coordinates
+from lfplatform.geometry.trajectories import decode_trajectories
 from lfplatform.losses.laplace import LossInputError, laplace_kl_from_log_scales
 from lfplatform.model.outputs import HeadOutput
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -10,6 +9,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
+from lfplatform.json_values import strict_json
 from lfplatform.metrics.matching import DEFAULT_IOU_THRESHOLDS, MetricInputError
 
 MISSING = "-"
@@ -81,26 +81,6 @@ def paper_table(
     return "\n".join(lines) + "\n"
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, Mapping):
-        return {str(key): _jsonable(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(item) for item in value]
-    if isinstance(value, torch.Tensor):
-        value = value.detach().cpu().numpy()
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist()) if value.ndim else _jsonable(value.item())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if value is None or isinstance(value, str):
-        return value
-    raise MetricInputError(f"cannot write a {type(value).__name__} to JSON; results must hold tensors or numbers")
-
-
 def results_to_json(results: Mapping[str, Any], path: str | Path | None = None, indent: int = 2) -> str:
     """Metric results (nested dicts of tensors / numbers) as JSON; NaN and inf become null.
 
@@ -110,7 +90,10 @@ def results_to_json(results: Mapping[str, Any], path: str | Path | None = None, 
     Returns:
         The JSON text.
     """
-    text = json.dumps(_jsonable(results), indent=indent, sort_keys=True, allow_nan=False)
+    try:
+        text = strict_json(results, indent=indent, sort_keys=True)
+    except TypeError as err:
+        raise MetricInputError(f"{err}; results must hold tensors or numbers") from None
     if path is not None:
         target = Path(path)
         target.parent.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import logging
 import os
 import pickle
@@ -19,6 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from lfplatform.atomic_files import write_text_atomic
 from lfplatform.errors import CheckpointError, UserError, near_keys
+from lfplatform.json_values import strict_json
 
 log = logging.getLogger("lfplatform")
 
@@ -106,6 +106,14 @@ def _checkpoint_config(checkpoint: dict[str, Any]) -> dict[str, Any]:
     return checkpoint.get("hyper_parameters", {}).get("config", {})
 
 
+NETWORK_GROUPS = ("fusion", "curriculum", "head")
+
+
+def group_chosen(overrides: list[str], group: str) -> bool:
+    """Whether command-line overrides choose ``group`` (``fusion=early``; ``fusion.channels=8`` does not)."""
+    return any(item.lstrip("+").split("=", 1)[0] == group for item in overrides)
+
+
 def data_chosen(overrides: list[str]) -> bool:
     """Whether command-line overrides choose the data (``data=...``, ``data.x=...``, ``experiment=...``)."""
     keys = (item.lstrip("+~").split("=", 1)[0] for item in overrides)
@@ -131,8 +139,8 @@ _MACHINE_DATA_KEYS = ("num_workers",)
 
 def model_config_for(cfg: DictConfig, checkpoint: dict[str, Any] | None, command: str,
                      overrides: list[str] | None = None) -> DictConfig:
-    """For evaluation commands the architecture comes from the checkpoint: the network groups the user did
-    not choose explicitly (fusion, curriculum, head: filled-in defaults) and the model. So does the data: the
+    """For evaluation commands the architecture comes from the checkpoint: the network groups the command line
+    does not choose (no ``fusion=``/``curriculum=``/``head=`` override: the defaults list's choice) and the model. So does the data: the
     checkpoint's whole data config when the command line chooses none (``overrides`` holds no ``data``/
     ``experiment`` override; the cache folder and loader workers stay this machine's), else the command line's
     data with the checkpoint's sensor and sweep layout. Which data is evaluated is logged either way."""
@@ -142,9 +150,8 @@ def model_config_for(cfg: DictConfig, checkpoint: dict[str, Any] | None, command
     if not stored:
         return cfg
     merged = OmegaConf.to_container(cfg, resolve=True)
-    filled = os.environ.get("LFPLATFORM_FILLED_DEFAULTS", "").split()
-    for group in ("fusion", "curriculum", "head"):
-        if f"+{group}={cfg[group].get('name', '')}" in filled or group not in merged:
+    for group in NETWORK_GROUPS:
+        if not group_chosen(overrides or [], group) or group not in merged:
             merged[group] = stored.get(group, merged.get(group))
     merged["model"] = stored.get("model", merged["model"])
     stored_data = stored.get("data") if isinstance(stored.get("data"), dict) else {}
@@ -213,23 +220,68 @@ def build_module(cfg: DictConfig, datamodule) -> "LaserFlowModule":
 
 
 def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
-    from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger, WandbLogger
+    """The CSV log every run writes (``<run_dir>/csv/metrics.csv``) plus the ``logger`` config's, if any.
+
+    ``cfg.logger`` is a ``_target_`` config (configs/logger/); its ``save_dir`` is ``run_dir``. For a
+    WandbLogger, ``name: null`` is the run directory's name and ``mode: auto`` is ``$WANDB_MODE``, else online
+    when a W&B account is configured and offline otherwise; ``mode: disabled`` adds no logger.
+    """
+    from hydra.errors import InstantiationException
+    from hydra.utils import get_class, instantiate
+    from lightning.pytorch.loggers import CSVLogger, WandbLogger
 
     loggers: list = [CSVLogger(save_dir=str(run_dir), name="csv", version="")]
-    kind = cfg.logger.name
-    if kind == "wandb":
-        mode = cfg.logger.get("mode", "auto")
-        if mode == "auto":
-            mode = os.environ.get("WANDB_MODE") or ("online" if _wandb_account_configured() else "offline")
-        if mode != "disabled":
-            loggers.append(
-                WandbLogger(project=cfg.logger.project, save_dir=str(run_dir), name=run_dir.name, mode=mode)
-            )
-    elif kind == "tensorboard":
-        loggers.append(TensorBoardLogger(save_dir=str(run_dir), name="tensorboard", version=""))
-    elif kind != "csv":
-        raise ConfigValueError(f"unknown logger '{kind}'; use logger=wandb, tensorboard or csv")
+    options = _container(cfg.get("logger")) or {}
+    if not options:
+        return loggers
+    if not isinstance(options, dict) or "_target_" not in options:
+        raise ConfigValueError("logger must be a _target_ config (configs/logger/); use logger=wandb, tensorboard or csv")
+    try:
+        target = get_class(options["_target_"])
+    except Exception as err:
+        raise ConfigValueError(f"logger._target_={options['_target_']}: {one_line_reason(err)}") from err
+    options["save_dir"] = str(run_dir)
+    if issubclass(target, WandbLogger):
+        if options.get("name") is None:
+            options["name"] = run_dir.name
+        if options.get("mode", "auto") == "auto":
+            options["mode"] = os.environ.get("WANDB_MODE") or ("online" if _wandb_account_configured() else "offline")
+        if options["mode"] == "disabled":
+            return loggers
+    try:
+        loggers.append(instantiate(options))
+    except InstantiationException as err:
+        raise ConfigValueError(f"logger ({options['_target_']}): {one_line_reason(err)}") from err
     return loggers
+
+
+def build_callbacks(cfg: DictConfig, run_dir: Path) -> list:
+    """The ``callbacks`` config's Lightning callbacks (configs/callbacks/), in config order; a ModelCheckpoint
+    without ``dirpath`` writes to ``<run_dir>/checkpoints``."""
+    from hydra.errors import InstantiationException
+    from hydra.utils import get_class, instantiate
+    from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+
+    configured = _container(cfg.get("callbacks")) or {}
+    if not isinstance(configured, dict):
+        raise ConfigValueError("callbacks must map names to _target_ configs (configs/callbacks/)")
+    callbacks = []
+    for name, options in configured.items():
+        if options is None:
+            continue
+        if not isinstance(options, dict) or "_target_" not in options:
+            raise ConfigValueError(f"callbacks.{name} needs a _target_ (a Lightning callback class), got {options!r}")
+        try:
+            target = get_class(options["_target_"])
+            if issubclass(target, ModelCheckpoint) and options.get("dirpath") is None:
+                options = {**options, "dirpath": str(run_dir / "checkpoints")}
+            callback = instantiate(options)
+        except (InstantiationException, ImportError, ValueError) as err:
+            raise ConfigValueError(f"callbacks.{name} ({options['_target_']}): {one_line_reason(err)}") from err
+        if not isinstance(callback, Callback):
+            raise ConfigValueError(f"callbacks.{name}: {options['_target_']} is not a Lightning Callback")
+        callbacks.append(callback)
+    return callbacks
 
 
 def _wandb_account_configured() -> bool:
@@ -245,7 +297,7 @@ _TRAINER_COUNTS = {"max_steps", "min_steps", "max_epochs", "min_epochs", "log_ev
 
 
 def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichModelSummary, RichProgressBar
+    from lightning.pytorch.callbacks import RichProgressBar
 
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
@@ -257,22 +309,12 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
         every = cfg.get("checkpoint_every_n_steps")
         if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 0):
             raise ConfigValueError(f"checkpoint_every_n_steps must be an integer >= 0 or null, got {every!r}")
+        callbacks += build_callbacks(cfg, run_dir)  # best-{step}.ckpt by the headline AP, lr monitor, summary
         callbacks += [
-            # best-{step}.ckpt: the lowest val/loss so far
-            ModelCheckpoint(
-                dirpath=str(run_dir / "checkpoints"),
-                filename="best-{step}",
-                monitor="val/loss",
-                mode="min",
-                save_top_k=1,
-                save_last=False,
-            ),
             # last.ckpt: the latest state, at every validation and every checkpoint_every_n_steps steps
             LastCheckpoint(run_dir / "checkpoints", every_n_steps=every),
             TrainingCounters(),  # the non-finite-loss counter goes on counting after a resume
             AlphaAnnealing(),
-            LearningRateMonitor(logging_interval="step"),
-            RichModelSummary(max_depth=2),
         ]
     trainer_kwargs = dict(_container(cfg.trainer))
     trainer_kwargs.pop("runtime", None)  # not a Trainer argument: applied to the network by build_module
@@ -292,23 +334,6 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
         raise ConfigValueError(f"invalid trainer config: {err}".replace("\n", " ")) from err
 
 
-def strict_json(values: Any) -> str:
-    """JSON that any parser reads: NaN and infinities (a metric with nothing to score) become null."""
-
-    def clean(value: Any) -> Any:
-        if isinstance(value, dict):
-            return {str(k): clean(v) for k, v in value.items()}
-        if isinstance(value, (list, tuple)):
-            return [clean(v) for v in value]
-        if isinstance(value, torch.Tensor) and value.numel() == 1:
-            value = value.item()
-        if isinstance(value, float) and not math.isfinite(value):
-            return None
-        return value
-
-    return json.dumps(clean(values), indent=2, sort_keys=True, allow_nan=False)
-
-
 def report_results(cfg: DictConfig, trainer: L.Trainer, module, stage: str, run_dir: Path) -> None:
     """Save every metric (metrics_<stage>.json) and the calibration curves (calibration_<stage>.json), log the
     paper-style table to the dashboard, write it (results_<stage>.md / .json) and print it with the run directory."""
@@ -319,7 +344,7 @@ def report_results(cfg: DictConfig, trainer: L.Trainer, module, stage: str, run_
     times = tuple(float(t) for t in cfg.evaluation.forecast_times)
     iou = {name: float(cfg.evaluation.ap_iou.get(name, 0.5)) for name in classes}
     metrics = module.last_metrics
-    write_text_atomic(run_dir / f"metrics_{stage}.json", strict_json(metrics))
+    write_text_atomic(run_dir / f"metrics_{stage}.json", strict_json(metrics, indent=2, sort_keys=True))
     write_calibration(run_dir / f"calibration_{stage}.json", module.last_calibration, module.future_interval)
     log_results_table(trainer.loggers, stage, metrics, classes, times, step=trainer.global_step, iou_thresholds=iou)
     # Last: `lfplatform ablate` takes an existing results_<stage>.json as "this step finished".
@@ -342,21 +367,22 @@ def _checkpoint_fits(checkpoint: Path | None):
         ) from exc
 
 
-# Sections whose added keys are checked elsewhere: Lightning validates the Trainer's keyword arguments.
-_OPEN_SECTIONS = ("trainer.",)
+# Sections whose added keys are checked elsewhere: Lightning validates the Trainer's keyword arguments, and
+# hydra.utils.instantiate the arguments of the logger and of each callback (an added callback is a new key).
+_OPEN_SECTIONS = ("trainer.", "logger.", "callbacks.")
 
 
 def check_added_keys(overrides: list[str]) -> None:
     """Refuse ``+key=value`` overrides that add a key nothing reads (``+foo=1``, ``+evaluation.rooi=atg4d``): the
     key must exist in the config composed without them, or lie in a section that checks its own keys
-    (``trainer``); group choices (``+fusion=early``) and forced additions (``++key=value``) are not checked.
+    (``trainer``, ``logger``, ``callbacks``); group choices and forced additions (``++key=value``) are not checked.
     Raises ConfigValueError naming the near matches. Needs a running Hydra app (it composes the config)."""
     from hydra import compose
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
-    from lfplatform.cli import APPENDED_GROUPS, _config_dir
+    from lfplatform import configs_dir
 
-    groups = {p.name for p in Path(_config_dir()).iterdir() if p.is_dir()} | set(APPENDED_GROUPS)
+    groups = {p.name for p in Path(configs_dir()).iterdir() if p.is_dir()}
     parsed = OverridesParser.create().parse_overrides(list(overrides))
     added = [o for o in parsed if o.is_add() and not o.is_force_add() and "/" not in o.key_or_group
              and o.key_or_group not in groups and not o.key_or_group.startswith(("hydra.", *_OPEN_SECTIONS))]
@@ -402,11 +428,7 @@ def run(command: str, cfg: DictConfig) -> None:
         check_added_keys(_task_overrides())
     if command == "data generate":
         return generate_data(cfg)
-    if "fusion" not in cfg or "curriculum" not in cfg or "head" not in cfg:
-        raise ConfigValueError("fusion, curriculum and head must be chosen: add +fusion=... +curriculum=... +head=...")
-    filled = os.environ.get("LFPLATFORM_FILLED_DEFAULTS")
-    if filled:
-        log.info("filled in defaults: %s", filled)
+    log.info("network: %s", " ".join(f"{group}={cfg[group].name}" for group in NETWORK_GROUPS))
     from lfplatform.decode.zero_motion import FORECASTS
     from lfplatform.training.checkpointing import save_last_checkpoint
 
