@@ -401,7 +401,7 @@ def _logs_config(root: Path, sensor, **overrides) -> dict:
 
 
 def _write(root: Path, split: str, name: str, scene) -> Path:
-    from lfplatform.data.mcap_io import write_scene
+    from lfplatform.data.mcap import write_scene
 
     (root / split).mkdir(parents=True, exist_ok=True)
     return write_scene(scene, root / split / name)
@@ -488,7 +488,7 @@ def test_two_logs_with_one_scene_name_are_an_error_not_a_merge(tmp_path):
 
 def test_two_lazily_indexed_scenes_with_one_name_are_an_error(tmp_path):
     from lfplatform.data.datamodule import DataConfigError, SceneSampleDataset
-    from lfplatform.data.mcap_io import read_scene
+    from lfplatform.data.mcap import read_scene
     from lfplatform.data.samples import SampleBuilder
     from test_samples import SENSOR, make_scene
 
@@ -610,7 +610,7 @@ def _cached_source(cache: Path):
 
 
 def test_a_truncated_cached_scene_is_named_and_simulated_again(tmp_path, caplog):
-    from lfplatform.data.mcap_io import read_scene
+    from lfplatform.data.mcap import read_scene
 
     source = _cached_source(tmp_path)
     paths = source.scenes("val") + source.scenes("train")
@@ -883,7 +883,7 @@ def test_an_error_in_a_loader_worker_keeps_its_class_and_one_line(tmp_path):
     from torch.utils.data import DataLoader
 
     from lfplatform.data.datamodule import DataConfigError, SampleCollator, SceneSampleDataset
-    from lfplatform.data.mcap_io import read_scene
+    from lfplatform.data.mcap import read_scene
     from lfplatform.data.samples import SampleBuilder
     from test_samples import SENSOR, make_scene
 
@@ -928,7 +928,7 @@ def test_data_generate_killed_with_sigkill_then_rerun(tmp_path, dataset_cache):
     assert again.returncode == 0, again.stderr[-2000:]
     assert f"{32 - written} of 32 scenes simulated" in again.stdout
     assert len(list(out.rglob("*.mcap"))) == 32 and not list(out.rglob(".*.partial"))
-    from lfplatform.data.mcap_io import read_scene
+    from lfplatform.data.mcap import read_scene
 
     for path in sorted(out.rglob("*.mcap")):
         assert len(read_scene(path).sweeps) == 4

@@ -145,7 +145,7 @@ def test_data_generate_writes_a_readable_dataset(tmp_path, dataset_cache):
                       "data.source.num_scenes.test=1", "data.source.sim.num_sweeps=6", "data.source.workers=1",
                       f"out={out}"], tmp_path, dataset_cache)
     assert result.returncode == 0, result.stderr[-3000:]
-    from lfplatform.data.mcap_io import read_scene
+    from lfplatform.data.mcap import read_scene
 
     files = sorted(out.rglob("*.mcap"))
     assert len(files) == 3

@@ -12,7 +12,7 @@ from torch.utils.data import DataLoader
 
 from lfplatform.data import Batch, LaserFlowDataModule
 from lfplatform.data.datamodule import DataConfigError, SampleCollator, resolve_sensor
-from lfplatform.data.mcap_io import McapFormatError, write_scene
+from lfplatform.data.mcap import McapFormatError, write_scene
 from lfplatform.registry import SOURCE
 from lfplatform.sources.mcap import SourceConfigError
 from test_samples import NUM_SWEEPS_IN_SCENE, SENSOR, make_scene

@@ -19,15 +19,9 @@ from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.writer import Writer as ProtobufWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from lfplatform.data import mcap_io
-from lfplatform.data.mcap_io import (
-    McapFormatError,
-    McapTopics,
-    quaternion_to_rotation,
-    read_scene,
-    rotation_to_quaternion,
-    write_scene,
-)
+from lfplatform.data.mcap import McapFormatError, McapTopics, read_scene, write_scene
+from lfplatform.data.mcap import writer as mcap_writer
+from lfplatform.geometry.rotations import quaternion_to_rotation, rotation_to_quaternion
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import BoxLabels, Scene, Sweep
 
@@ -647,7 +641,7 @@ def test_interrupted_write_leaves_no_file(tmp_path, monkeypatch):
     def explode(*args, **kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr(mcap_io, "_marker_message", explode)
+    monkeypatch.setattr(mcap_writer, "_marker_message", explode)
     target = tmp_path / "out.mcap"
     with pytest.raises(OSError, match="disk full"):
         write_scene(scene, target)
@@ -656,7 +650,7 @@ def test_interrupted_write_leaves_no_file(tmp_path, monkeypatch):
     monkeypatch.undo()
     write_scene(scene, target)
     before = target.read_bytes()
-    monkeypatch.setattr(mcap_io, "_marker_message", explode)
+    monkeypatch.setattr(mcap_writer, "_marker_message", explode)
     with pytest.raises(OSError):
         write_scene(_scene(np.random.default_rng(15)), target)
     assert target.read_bytes() == before

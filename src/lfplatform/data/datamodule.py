@@ -25,7 +25,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from lfplatform.data.augment import AugmentConfig
 from lfplatform.data.batch import Batch
-from lfplatform.data.mcap_io import McapFormatError, read_scene
+from lfplatform.data.mcap import McapFormatError, read_scene
 from lfplatform.data.sampling import SceneBlockSampler
 from lfplatform.data.samples import SampleBuilder
 from lfplatform.data.sensor import SensorSpec

@@ -2,7 +2,7 @@
 
 Layout of a file written by :func:`write_prediction_log` (chunked, zstd compressed), one message per frame and
 topic, each with log_time = publish_time = the input frame's point-cloud timestamp (integer nanoseconds), so
-opening it together with the input log (``lfplatform.data.mcap_io``: ``/lidar``, frame ``lidar``) shows input
+opening it together with the input log (``lfplatform.data.mcap``: ``/lidar``, frame ``lidar``) shows input
 and predictions at the same instants:
 
 - ``/predictions/markers`` ``foxglove.SceneUpdate`` (protobuf) with three entities in the given coordinate
@@ -41,18 +41,17 @@ from foxglove_schemas_protobuf.CylinderPrimitive_pb2 import CylinderPrimitive
 from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.Point3_pb2 import Point3
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
-from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
-from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema as register_protobuf_schema
 
 from lfplatform.atomic_files import atomic_open
+from lfplatform.data.mcap.foxglove import timestamp, yaw_quaternion
 from lfplatform.evaluation import class_colors
 
 PREDICTION_SCHEMA_NAME = "lfplatform.PredictedObjects"
@@ -119,14 +118,6 @@ class PredictionTopics:
 
     markers: str = "/predictions/markers"
     objects: str = "/predictions/objects"
-
-
-def _stamp(ns: int) -> Timestamp:
-    return Timestamp(seconds=ns // 1_000_000_000, nanos=ns % 1_000_000_000)
-
-
-def _yaw_quaternion(yaw: float) -> Quaternion:
-    return Quaternion(x=0.0, y=0.0, z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw))
 
 
 def _frame_arrays(frame: Mapping[str, Any], where: str, num_classes: int) -> dict[str, np.ndarray]:
@@ -200,7 +191,7 @@ def _marker_message(
     names = [class_names[label] for label in arrays["labels"].tolist()]
     cubes = [
         CubePrimitive(
-            pose=Pose(position=Vector3(x=x, y=y, z=box_z), orientation=_yaw_quaternion(heading)),
+            pose=Pose(position=Vector3(x=x, y=y, z=box_z), orientation=yaw_quaternion(heading)),
             size=Vector3(x=length, y=width, z=box_height),
             color=Color(r=r, g=g, b=b, a=0.45),
         )
@@ -208,7 +199,7 @@ def _marker_message(
     ]
     texts = [
         TextPrimitive(
-            pose=Pose(position=Vector3(x=x, y=y, z=box_z + 0.5 * box_height + 0.4), orientation=_yaw_quaternion(0.0)),
+            pose=Pose(position=Vector3(x=x, y=y, z=box_z + 0.5 * box_height + 0.4), orientation=yaw_quaternion(0.0)),
             billboard=True, font_size=14.0, scale_invariant=True, color=Color(r=r, g=g, b=b, a=1.0),
             text=f"{name} {score:.2f}",
         )
@@ -217,7 +208,7 @@ def _marker_message(
     lines = [
         LinePrimitive(
             type=LinePrimitive.Type.LINE_STRIP,
-            pose=Pose(position=Vector3(x=0.0, y=0.0, z=box_z), orientation=_yaw_quaternion(0.0)),
+            pose=Pose(position=Vector3(x=0.0, y=0.0, z=box_z), orientation=yaw_quaternion(0.0)),
             thickness=_FORECAST_LINE_WIDTH,
             scale_invariant=False,
             points=[Point3(x=px, y=py, z=0.0) for px, py in track],
@@ -229,7 +220,7 @@ def _marker_message(
     step_rgb = np.repeat(rgb[:, None], steps, axis=1)  # (N, T+1, 3)
     cylinders = [
         CylinderPrimitive(
-            pose=Pose(position=Vector3(x=x, y=y, z=box_z), orientation=_yaw_quaternion(heading)),
+            pose=Pose(position=Vector3(x=x, y=y, z=box_z), orientation=yaw_quaternion(heading)),
             size=Vector3(x=2.0 * along, y=2.0 * cross, z=_UNCERTAINTY_THICKNESS),
             bottom_scale=1.0,
             top_scale=1.0,
@@ -240,7 +231,7 @@ def _marker_message(
             step_rgb.reshape(-1, 3).tolist(), np.broadcast_to(fade, yaw.shape).reshape(-1).tolist(),
         )
     ]
-    stamp = _stamp(stamp_ns)
+    stamp = timestamp(stamp_ns)
     return SceneUpdate(
         entities=[
             SceneEntity(timestamp=stamp, frame_id=frame_id, id="predictions/boxes", cubes=cubes, texts=texts),

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Mapping
 
-from lfplatform.data.mcap_io import McapTopics, read_scene
+from lfplatform.data.mcap import McapTopics, read_scene
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import Scene
 from lfplatform.errors import UserError
@@ -25,13 +25,13 @@ def check_split(split: str) -> None:
 
 @SOURCE.register("mcap")
 class McapSource:
-    """Scenes from MCAP logs (see :mod:`lfplatform.data.mcap_io` for the formats read).
+    """Scenes from MCAP logs (see :mod:`lfplatform.data.mcap` for the formats read).
 
     Args:
         root: folder the split patterns are relative to.
         splits: glob pattern per split, e.g. ``{train: "train/*.mcap", val: "val/*.mcap", test: "test/*.mcap"}``;
             a split may be left out when it is never used.
-        topics: topic names (fields of :class:`~lfplatform.data.mcap_io.McapTopics`); None for the defaults.
+        topics: topic names (fields of :class:`~lfplatform.data.mcap.McapTopics`); None for the defaults.
         require_labels: refuse unlabelled logs (training and evaluation need labels).
         sensor: the SensorSpec used for logs without ``lfplatform.sensor`` metadata.
     """

@@ -36,12 +36,13 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import CLASS_IDS, BoxLabels, Scene, Sweep
+from lfplatform.geometry.rotations import quaternion_to_rotation
 from lfplatform.geometry.se3 import compose, invert_se3, make_se3, transform_points
 from lfplatform.registry import SOURCE
 from lfplatform.sources.mcap import SourceConfigError, check_split
@@ -119,25 +120,9 @@ def read_lidar_file(path: str | Path) -> np.ndarray:
     return raw.reshape(-1, POINT_COLUMNS)
 
 
-def quaternion_headings(quaternions: np.ndarray) -> np.ndarray:
-    """(M, 4) w, x, y, z unit quaternions -> (M, 3) images of the x axis (the box heading)."""
-    w, x, y, z = np.asarray(quaternions, dtype=np.float64).T
-    return np.stack([1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)], axis=1)
-
-
-def quaternion_matrix(quaternion: Sequence[float]) -> np.ndarray:
-    """(3, 3) rotation of a w, x, y, z quaternion (normalised first)."""
-    w, x, y, z = np.asarray(quaternion, dtype=np.float64) / np.linalg.norm(quaternion)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def record_pose(record: dict[str, Any]) -> np.ndarray:
     """(4, 4) float64 SE(3) of an ego_pose or calibrated_sensor record (``translation``, ``rotation``)."""
-    return make_se3(quaternion_matrix(record["rotation"]), np.asarray(record["translation"], dtype=np.float64))
+    return make_se3(quaternion_to_rotation(np.array([record["rotation"]]), scalar_first=True)[0], np.asarray(record["translation"], dtype=np.float64))
 
 
 def points_in_boxes(xyz: np.ndarray, boxes: np.ndarray, track_id: np.ndarray) -> np.ndarray:
@@ -403,7 +388,8 @@ class NuScenesSource:
         rotation = world_to_sensor[:3, :3]
         centers = np.array([a["translation"] for a in annotations], dtype=np.float64).reshape(m, 3)
         wlh = np.array([a["size"] for a in annotations], dtype=np.float64).reshape(m, 3)
-        headings = quaternion_headings(np.array([a["rotation"] for a in annotations]).reshape(m, 4)) @ rotation.T
+        quaternions = np.array([a["rotation"] for a in annotations]).reshape(m, 4)  # w, x, y, z
+        headings = quaternion_to_rotation(quaternions, scalar_first=True)[:, :, 0] @ rotation.T  # images of x
         yaw = np.arctan2(headings[:, 1], headings[:, 0])
         boxes = np.concatenate([transform_points(centers, world_to_sensor), wlh[:, [1, 0, 2]], yaw[:, None]], axis=1)
         world_velocity = np.array([nusc.box_velocity(a["token"]) for a in annotations], dtype=np.float64).reshape(m, 3)

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from lfplatform.atomic_files import remove_partials, write_text_atomic
-from lfplatform.data.mcap_io import McapFormatError, read_scene, write_scene
+from lfplatform.data.mcap import McapFormatError, read_scene, write_scene
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.sim import SimConfig, simulate_scenes
 from lfplatform.data.structures import Scene
