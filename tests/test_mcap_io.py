@@ -22,8 +22,9 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from lfplatform.data.mcap import McapFormatError, McapTopics, read_scene, write_scene
 from lfplatform.data.mcap import writer as mcap_writer
 from lfplatform.geometry.rotations import quaternion_to_rotation, rotation_to_quaternion
+from lfplatform.data.class_colors import CLASS_RGB
 from lfplatform.data.sensor import SensorSpec
-from lfplatform.data.structures import BoxLabels, Scene, Sweep
+from lfplatform.data.structures import CLASS_NAMES, BoxLabels, Scene, Sweep
 
 T0 = 1_700_000_000.0
 
@@ -210,6 +211,9 @@ def test_file_is_chunked_compressed_and_self_describing(tmp_path):
         assert transform.translation.x == scene.sweeps[0].sensor_to_world[0, 3]
         markers = next(iter(reader.iter_decoded_messages(topics=["/markers"]))).decoded_message
         assert len(markers.entities[0].cubes) == len(scene.labels[0])
+        for cube, class_id in zip(markers.entities[0].cubes, scene.labels[0].class_id):  # the figures' colours
+            rgb = CLASS_RGB[CLASS_NAMES[class_id]]
+            assert (cube.color.r, cube.color.g, cube.color.b, cube.color.a) == pytest.approx((*rgb, 0.5))
         annotation = json.loads(next(iter(reader.iter_messages(topics=["/annotations"])))[2].data)
         assert annotation["track_id"] == scene.labels[0].track_id.tolist()
 

@@ -23,6 +23,7 @@ from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema as register_protobuf_schema
 
 from lfplatform.atomic_files import atomic_open
+from lfplatform.data.class_colors import class_colors
 from lfplatform.data.mcap.foxglove import duration, timestamp, to_ns, yaw_quaternion
 from lfplatform.data.mcap.format import (
     ANNOTATION_JSON_SCHEMA,
@@ -42,12 +43,7 @@ from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import CLASS_NAMES, BoxLabels, Scene, Sweep
 from lfplatform.geometry.rotations import rotation_to_quaternion
 
-_CLASS_RGBA: dict[int, tuple[float, float, float, float]] = {
-    1: (0.2, 0.6, 1.0, 0.5),  # vehicle
-    2: (1.0, 0.3, 0.3, 0.5),  # pedestrian
-    3: (0.3, 1.0, 0.3, 0.5),  # bicycle
-}
-_OTHER_RGBA = (0.7, 0.7, 0.7, 0.5)
+MARKER_ALPHA = 0.5  # ground-truth boxes, coloured by class (lfplatform.data.class_colors)
 
 _COMPRESSIONS = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
@@ -202,7 +198,7 @@ def _annotation_payload(labels: BoxLabels, stamp_ns: int) -> bytes:
 
 def _marker_message(labels: BoxLabels, stamp_ns: int, lifetime_s: float) -> SceneUpdate:
     boxes = np.asarray(labels.boxes, dtype=np.float64).reshape(-1, 7)
-    rgba = [_CLASS_RGBA.get(c, _OTHER_RGBA) for c in np.asarray(labels.class_id).tolist()]
+    rgb = class_colors(CLASS_NAMES)[np.asarray(labels.class_id, dtype=np.int64)]  # (M, 3)
     cubes = [
         CubePrimitive(
             pose=Pose(
@@ -210,9 +206,9 @@ def _marker_message(labels: BoxLabels, stamp_ns: int, lifetime_s: float) -> Scen
                 orientation=yaw_quaternion(box[6]),
             ),
             size=Vector3(x=box[3], y=box[4], z=box[5]),
-            color=Color(r=r, g=g, b=b, a=a),
+            color=Color(r=r, g=g, b=b, a=MARKER_ALPHA),
         )
-        for box, (r, g, b, a) in zip(boxes.tolist(), rgba)
+        for box, (r, g, b) in zip(boxes.tolist(), rgb.tolist())
     ]
     lifetime_ns = to_ns(lifetime_s)
     entity = SceneEntity(
