@@ -75,7 +75,7 @@ def test_small_model_overfits_one_sample(fusion, one_sample_batch):
     target = {"boxes": batch.boxes[0, keep, 0], "labels": torch.ones(int(keep.sum()), dtype=torch.long)}
     ap = BEVAveragePrecision(iou_threshold={"vehicle": 0.7}, classes=("vehicle",))
     ap.update(detections, [target])
-    assert float(ap.compute()["vehicle"]) == pytest.approx(1.0)
+    assert float(ap.compute()["AP/vehicle"]) == pytest.approx(1.0)
 
     # The decoded forecasts follow the motion: on the moving vehicles they beat holding the t = 0 box still.
     from lfplatform.geometry.iou import bev_iou

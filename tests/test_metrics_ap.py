@@ -137,7 +137,7 @@ def test_matches_shapely_reference_single_class(seed):
     frames = random_frames(seed)
     result = run_metric(BEVAveragePrecision(iou_threshold=0.5), frames)
     expected = reference_ap([(p, t) for p, t in frames], 1, 0.5)
-    assert result["vehicle"].item() == pytest.approx(expected, abs=1e-9)
+    assert result["AP/vehicle"].item() == pytest.approx(expected, abs=1e-9)
     assert 0.0 < expected < 1.0
 
 
@@ -147,8 +147,8 @@ def test_difficulty_level_matches_reference_with_ignored_ground_truth(seed):
     rng = np.random.default_rng(seed)
     for _, target in frames:
         target["num_points"] = torch.tensor(rng.integers(1, 12, target["boxes"].shape[0]), dtype=torch.int64)
-    level_1 = run_metric(BEVAveragePrecision(iou_threshold=0.5, min_points=6), frames)["vehicle"].item()
-    level_2 = run_metric(BEVAveragePrecision(iou_threshold=0.5, min_points=1), frames)["vehicle"].item()
+    level_1 = run_metric(BEVAveragePrecision(iou_threshold=0.5, min_points=6), frames)["AP/vehicle"].item()
+    level_2 = run_metric(BEVAveragePrecision(iou_threshold=0.5, min_points=1), frames)["AP/vehicle"].item()
     assert level_1 == pytest.approx(reference_ap(frames, 1, 0.5, min_points=6), abs=1e-9)
     assert level_2 == pytest.approx(reference_ap(frames, 1, 0.5), abs=1e-9)
     assert level_1 != pytest.approx(level_2)
@@ -159,7 +159,7 @@ def test_matches_shapely_reference_multiclass_default_thresholds():
     metric = BEVAveragePrecision(classes=("vehicle", "pedestrian", "bicycle"))
     result = run_metric(metric, frames, batch=3)
     for name, label, threshold in (("vehicle", 1, 0.7), ("pedestrian", 2, 0.5), ("bicycle", 3, 0.5)):
-        assert result[name].item() == pytest.approx(reference_ap(frames, label, threshold), abs=1e-9), name
+        assert result[f"AP/{name}"].item() == pytest.approx(reference_ap(frames, label, threshold), abs=1e-9), name
 
 
 def test_perfect_predictions_give_one_and_score_order_does_not_matter():
@@ -168,22 +168,22 @@ def test_perfect_predictions_give_one_and_score_order_does_not_matter():
         ({"boxes": t["boxes"].clone(), "scores": torch.rand(len(t["boxes"])), "labels": t["labels"].clone()}, t)
         for _, t in frames
     ]
-    assert run_metric(BEVAveragePrecision(), perfect)["vehicle"].item() == pytest.approx(1.0)
+    assert run_metric(BEVAveragePrecision(), perfect)["AP/vehicle"].item() == pytest.approx(1.0)
     # Shuffling detections within frames and frames within the run leaves AP unchanged.
     frames = random_frames(4)
-    base = run_metric(BEVAveragePrecision(iou_threshold=0.5), frames)["vehicle"]
+    base = run_metric(BEVAveragePrecision(iou_threshold=0.5), frames)["AP/vehicle"]
     shuffled = []
     for pred, target in reversed(frames):
         order = torch.randperm(len(pred["scores"]))
         shuffled.append(({k: v[order] for k, v in pred.items()}, target))
-    assert run_metric(BEVAveragePrecision(iou_threshold=0.5), shuffled)["vehicle"] == pytest.approx(base.item(), abs=1e-12)
+    assert run_metric(BEVAveragePrecision(iou_threshold=0.5), shuffled)["AP/vehicle"] == pytest.approx(base.item(), abs=1e-12)
 
 
 def test_shuffled_scores_lower_ap_like_reference():
     frames = random_frames(5)
     generator = torch.Generator().manual_seed(0)
     scrambled = [({**p, "scores": torch.rand(len(p["scores"]), generator=generator)}, t) for p, t in frames]
-    value = run_metric(BEVAveragePrecision(iou_threshold=0.5), scrambled)["vehicle"].item()
+    value = run_metric(BEVAveragePrecision(iou_threshold=0.5), scrambled)["AP/vehicle"].item()
     assert value == pytest.approx(reference_ap(scrambled, 1, 0.5), abs=1e-9)
 
 
@@ -198,7 +198,7 @@ def test_duplicate_detection_is_false_positive():
     metric.update([pred], [{"boxes": gt, "labels": torch.tensor([1, 1])}])
     assert metric.det_tp[0].tolist() == [1, 0, 1]
     # PR points (1, 1/2), (1/2, 1/2), (2/3, 1): AP = 1/2 * 1 + 1/2 * 2/3.
-    assert metric.compute()["vehicle"].item() == pytest.approx(0.5 + 1.0 / 3.0)
+    assert metric.compute()["AP/vehicle"].item() == pytest.approx(0.5 + 1.0 / 3.0)
 
 
 def test_greedy_prefers_highest_iou_unmatched_gt():
@@ -220,15 +220,15 @@ def test_empty_frames_and_classes_without_ground_truth():
     ]
     metric = BEVAveragePrecision(iou_threshold=0.5, classes=("vehicle", "pedestrian"))
     result = run_metric(metric, with_empty)
-    assert result["vehicle"].item() == pytest.approx(reference_ap(with_empty, 1, 0.5), abs=1e-9)
-    assert math.isnan(result["pedestrian"].item())
+    assert result["AP/vehicle"].item() == pytest.approx(reference_ap(with_empty, 1, 0.5), abs=1e-9)
+    assert math.isnan(result["AP/pedestrian"].item())
 
     untouched = BEVAveragePrecision()
     untouched.update([], [])
-    assert math.isnan(untouched.compute()["vehicle"].item())
+    assert math.isnan(untouched.compute()["AP/vehicle"].item())
     no_detections = BEVAveragePrecision()
     no_detections.update([empty_pred()], [frames[0][1]])
-    assert no_detections.compute()["vehicle"].item() == 0.0
+    assert no_detections.compute()["AP/vehicle"].item() == 0.0
 
 
 def test_average_precision_ties_form_one_operating_point():
@@ -240,11 +240,11 @@ def test_average_precision_ties_form_one_operating_point():
 
 def test_frame_ids_deduplicate_repeated_frames():
     frames = random_frames(8)
-    once = run_metric(BEVAveragePrecision(iou_threshold=0.5), frames)["vehicle"]
+    once = run_metric(BEVAveragePrecision(iou_threshold=0.5), frames)["AP/vehicle"]
     tagged = [({**p, "frame_id": f"log/{i}"}, t) for i, (p, t) in enumerate(frames)]
     metric = BEVAveragePrecision(iou_threshold=0.5)
     twice = run_metric(metric, tagged + tagged[:3])
-    assert twice["vehicle"].item() == pytest.approx(once.item(), abs=1e-12)
+    assert twice["AP/vehicle"].item() == pytest.approx(once.item(), abs=1e-12)
     states = metric.deduplicated_states()
     assert states["frame_gt_count"].sum() == sum(len(t["boxes"]) for _, t in frames)
     untagged = BEVAveragePrecision(iou_threshold=0.5)
@@ -255,10 +255,10 @@ def test_frame_ids_deduplicate_repeated_frames():
 def test_class_mapping_by_position_or_dict():
     frames = random_frames(9, labels=(1, 2, 3))
     by_dict = run_metric(BEVAveragePrecision(iou_threshold=0.5, classes={"bicycle": 3}), frames)
-    assert list(by_dict) == ["bicycle"]
-    assert by_dict["bicycle"].item() == pytest.approx(reference_ap(frames, 3, 0.5), abs=1e-9)
+    assert list(by_dict) == ["AP/bicycle"]
+    assert by_dict["AP/bicycle"].item() == pytest.approx(reference_ap(frames, 3, 0.5), abs=1e-9)
     by_position = run_metric(BEVAveragePrecision(iou_threshold=0.5, classes=("a", "b")), frames)
-    assert by_position["b"].item() == pytest.approx(reference_ap(frames, 2, 0.5), abs=1e-9)
+    assert by_position["AP/b"].item() == pytest.approx(reference_ap(frames, 2, 0.5), abs=1e-9)
 
 
 def test_roi_drops_outside_ground_truth_and_detections():
@@ -271,10 +271,10 @@ def test_roi_drops_outside_ground_truth_and_detections():
     target = {"boxes": gt, "labels": torch.tensor([1, 1])}
     plain = BEVAveragePrecision()
     plain.update([pred], [target])
-    assert plain.compute()["vehicle"].item() == pytest.approx(0.25)  # FP first, then 1 of 2 GT
+    assert plain.compute()["AP/vehicle"].item() == pytest.approx(0.25)  # FP first, then 1 of 2 GT
     nuscenes = BEVAveragePrecision(roi="nuscenes")
     nuscenes.update([pred], [target])
-    assert nuscenes.compute()["vehicle"].item() == pytest.approx(1.0)
+    assert nuscenes.compute()["AP/vehicle"].item() == pytest.approx(1.0)
 
 
 def test_region_of_interest_shapes_and_configs():
@@ -314,17 +314,18 @@ def test_bad_input_errors():
 
 
 def test_paper_table_and_json(tmp_path):
-    results = {"vehicle": torch.tensor(0.845), "vehicle/l2@0.0s": torch.tensor(0.19),
+    results = {"AP/vehicle": torch.tensor(0.845), "vehicle/l2@0.0s": torch.tensor(0.19),
                "vehicle/l2@1.0s": torch.tensor(0.31), "vehicle/l2@3.0s": torch.tensor(0.994)}
     table = paper_table(results, ("vehicle",))
     lines = table.strip().splitlines()
     assert lines[0] == "| Method | AP (%) 0.7 IoU | L2 (cm) 0.0 s | L2 (cm) 1.0 s | L2 (cm) 3.0 s |"
     assert lines[2] == "| LaserFlow | 84.5 | 19 | 31 | 99 |"
-    multi = paper_table({"Vehicle Only": results, "Multi-Class": {**results, "pedestrian": torch.tensor(float("nan"))}},
+    assert paper_table({"vehicle": 0.845}, ("vehicle",)).splitlines()[2].startswith("| LaserFlow | - |")  # one spelling
+    multi = paper_table({"Vehicle Only": results, "Multi-Class": {**results, "AP/pedestrian": torch.tensor(float("nan"))}},
                         ("vehicle", "pedestrian"))
     assert "Pedestrian AP (%) 0.5 IoU" in multi.splitlines()[0]
     assert multi.splitlines()[2].endswith("| - | - | - | - |")
-    text = results_to_json({**results, "pedestrian": torch.tensor(float("nan")), "observed": torch.ones(2, 2)},
+    text = results_to_json({**results, "AP/pedestrian": torch.tensor(float("nan")), "observed": torch.ones(2, 2)},
                            tmp_path / "out" / "metrics.json")
-    assert '"pedestrian": null' in text
+    assert '"AP/pedestrian": null' in text
     assert (tmp_path / "out" / "metrics.json").read_text().strip() == text

@@ -98,7 +98,7 @@ def free_port() -> int:
 def test_two_gloo_ranks_match_one_process(tmp_path):
     mp.spawn(worker, args=(free_port(), str(tmp_path)), nprocs=2, join=True)
     reference = single_process_results()
-    assert 0.0 < reference["ap"]["vehicle"].item() < 1.0
+    assert 0.0 < reference["ap"]["AP/vehicle"].item() < 1.0
     for rank in (0, 1):
         results = torch.load(tmp_path / f"rank{rank}.pt")
         for scenario in ("alone", "split"):

@@ -60,7 +60,7 @@ def test_logged_names_with_stage_prefix_and_tensor_values_give_the_same_table():
 
 
 def test_one_row_per_method():
-    markdown = results_markdown({"early": {"AP/vehicle": 0.5}, "proposed": {"vehicle/ap": 0.6}}, ("vehicle",))
+    markdown = results_markdown({"early": {"AP/vehicle": 0.5}, "proposed": {"AP/vehicle": 0.6}}, ("vehicle",))
     assert table_row(markdown, "early")[1] == "50.0" and table_row(markdown, "proposed")[1] == "60.0"
 
 

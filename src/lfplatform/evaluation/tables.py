@@ -2,7 +2,7 @@
 
 Metric names are accepted as ``LaserFlowModule.last_metrics`` has them ("AP/vehicle", "vehicle/l2@1.0s",
 "vehicle/recall", "calibration/miscalibration"), as logged (the same with a "val/" or "test/" stage prefix), or
-as :func:`lfplatform.metrics.paper_table` reads them ("vehicle/ap"). AP prints in percent, L2 in centimetres.
+as :func:`lfplatform.metrics.paper_table` reads them ("AP/vehicle", as logged). AP prints in percent, L2 in centimetres.
 """
 
 from __future__ import annotations
@@ -39,14 +39,12 @@ def _check_stage(stage: str) -> str:
 
 
 def _paper_keys(metrics: Mapping[str, Any], stage: str | None) -> dict[str, Any]:
-    """Metric names as paper_table reads them: stage prefix dropped, "AP/<class>" renamed "<class>/ap"."""
+    """Metric names as paper_table reads them: stage prefix dropped."""
     renamed: dict[str, Any] = {}
     for key, value in metrics.items():
         name = str(key)
         if stage and name.startswith(f"{stage}/"):
             name = name[len(stage) + 1 :]
-        if name.startswith("AP/"):
-            name = f"{name[3:]}/ap"
         renamed[name] = value
     return renamed
 
@@ -75,7 +73,7 @@ def _other_metrics(metrics: Mapping[str, Any], classes: Sequence[str], times: Se
     """The flat metrics the paper table does not show (recall reached, score threshold, calibration, ...)."""
     if _is_per_method(metrics):
         return []
-    shown = {f"{name}/ap" for name in classes} | {f"{name}/l2@{float(t)}s" for name in classes for t in times}
+    shown = {f"AP/{name}" for name in classes} | {f"{name}/l2@{float(t)}s" for name in classes for t in times}
     extra = []
     for key, value in sorted(_paper_keys(metrics, stage).items()):
         if key in shown:

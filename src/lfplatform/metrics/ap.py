@@ -62,7 +62,8 @@ class BEVAveragePrecision(FrameMatchedMetric):
 
     ``update(preds, targets)`` takes lists with one dict per frame: preds {boxes (N, 5) (x, y, l, w, yaw),
     scores (N,), labels (N,)}, targets {boxes (M, 5), labels (M,)}; an optional "frame_id" de-duplicates frames
-    seen twice. ``compute()`` returns {class name: () float64 AP}; a class without ground truth gets NaN.
+    seen twice. ``compute()`` returns {"AP/<class name>": () float64 AP} (the key every table, log and
+    results file uses); a class without ground truth gets NaN.
     """
 
     higher_is_better = True
@@ -98,6 +99,6 @@ class BEVAveragePrecision(FrameMatchedMetric):
         scores, hits, labels = states["det_score"], states["det_tp"], states["det_class"]
         gt_count = states["frame_gt_count"].sum(0)
         return {
-            name: average_precision(scores[labels == index], hits[labels == index], int(gt_count[index]))
+            f"AP/{name}": average_precision(scores[labels == index], hits[labels == index], int(gt_count[index]))
             for index, name in enumerate(self.class_names)
         }

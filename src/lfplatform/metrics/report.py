@@ -32,7 +32,7 @@ def _number(value: Any) -> float | None:
 def _row_cells(results: Mapping[str, Any], classes: Sequence[str], times: Sequence[float]) -> list[str]:
     cells = []
     for name in classes:
-        ap = _number(results.get(f"{name}/ap", results.get(name)))
+        ap = _number(results.get(f"AP/{name}"))
         cells.append(MISSING if ap is None else f"{100.0 * ap:.1f}")
         for time in times:
             l2 = _number(results.get(f"{name}/l2@{float(time)}s"))
@@ -50,7 +50,7 @@ def paper_table(
     """Markdown table in the format of the paper's Tables I-III: AP (%) and L2 (cm) per class.
 
     Args:
-        results: merged outputs of :class:`BEVAveragePrecision` ({cls: AP} or {f"{cls}/ap": AP}) and
+        results: merged outputs of :class:`BEVAveragePrecision` ({f"AP/{cls}": AP}) and
             :class:`ForecastL2AtRecall` ({f"{cls}/l2@{t}s": metres}); or a mapping method name -> such a dict to
             get one row per method. Missing or NaN entries print as "-".
         classes: class names, one column group each (the class name prefixes the headers for several).

@@ -266,7 +266,7 @@ class LaserFlowModule(L.LightningModule):
     def _log_metrics(self, stage: str) -> None:
         results: dict[str, float] = {}
         for level in self.levels:
-            level_results = {f"AP/{name}": float(value) for name, value in self.ap_metrics[level].compute().items()}
+            level_results = {key: float(value) for key, value in self.ap_metrics[level].compute().items()}
             level_results.update({name: float(value) for name, value in self.forecast_metrics[level].compute().items()})
             if level == self.headline_level:
                 results.update(level_results)
