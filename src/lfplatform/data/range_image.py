@@ -15,7 +15,12 @@ import numpy as np
 import torch
 
 from lfplatform.data.sensor import SensorSpec
-from lfplatform.geometry.projection import azimuth_to_column, elevation_to_row, spherical_coordinates
+from lfplatform.geometry.projection import (
+    azimuth_to_column,
+    elevation_to_row,
+    nearest_point_per_pixel,
+    spherical_coordinates,
+)
 
 BASE_CHANNELS: tuple[str, ...] = ("range", "intensity", "valid")
 MAP_CHANNELS: tuple[str, ...] = ("height_above_ground", "on_road")
@@ -123,16 +128,7 @@ def build_range_image(
         rows = elevation_to_row(elevation, sensor.elevations())
     cols = azimuth_to_column(azimuth, width)
 
-    # Nearest point per pixel without sorting: the per-pixel minimum range (scatter amin), then among the
-    # points at that range the lowest index (a second scatter amin), i.e. the first point of the pixel's run
-    # in a stable sort by (pixel, range). Dropped points go to one extra slot past the last pixel.
-    num_pixels = height * width
-    slot = torch.where(keep, rows * width + cols, num_pixels)
-    distance_kept = torch.where(keep, distance, torch.inf)
-    nearest = torch.full((num_pixels + 1,), torch.inf).scatter_reduce_(0, slot, distance_kept, "amin")
-    candidate = torch.where(keep & (distance_kept == nearest[slot]), torch.arange(num_points), num_points)
-    winner = torch.full((num_pixels + 1,), num_points).scatter_reduce_(0, slot, candidate, "amin")[:num_pixels]
-    winner = winner.view(height, width)
+    winner = nearest_point_per_pixel(rows * width + cols, distance, keep, height * width).view(height, width)
     valid = winner < num_points
     point_index = torch.where(valid, winner, -1)
     # Empty pixels read a padding row of zeros appended after the N points (also safe for N = 0).

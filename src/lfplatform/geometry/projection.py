@@ -7,6 +7,10 @@ Conventions (shared by range-image building, early fusion and feature warping):
   decreases: ``col = floor((pi - theta) / (2 pi) * W)`` wrapped into [0, W).
 - Row from elevation phi = asin(z / r) against the beam table, which is stored in row order: row 0 is the
   highest beam. The nearest beam elevation wins.
+- Several points on one pixel: the smallest range wins, the lowest point index among equal ranges
+  (:func:`nearest_point_per_pixel`). Which points take part is the caller's rule: range images keep every
+  point in the sensor's range limits (the outermost beams take the elevations beyond the table), warping
+  drops points more than half a beam spacing outside the table.
 """
 
 from __future__ import annotations
@@ -61,3 +65,31 @@ def project_to_pixels(
     """
     r, theta, phi = spherical_coordinates(xyz)
     return elevation_to_row(phi, beam_elevations), azimuth_to_column(theta, width), r
+
+
+def nearest_point_per_pixel(
+    pixel: torch.Tensor, distance: torch.Tensor, keep: torch.Tensor, num_pixels: int
+) -> torch.Tensor:
+    """The point that each pixel shows, without sorting: per pixel the smallest distance (scatter amin), then
+    among the points at that distance the lowest index (a second scatter amin), i.e. the first point of the
+    pixel's run in a stable sort by (pixel, distance).
+
+    Args:
+        pixel: (P,) int64 flat pixel index of each point (any value where ``keep`` is False).
+        distance: (P,) float distance of each point.
+        keep: (P,) bool, the point takes part.
+        num_pixels: pixels of the flat image(s).
+
+    Returns:
+        (num_pixels,) int64 index of the winning point, P where no kept point lands.
+    """
+    num_points = int(pixel.shape[0])
+    device = pixel.device
+    # Points left out go to one extra slot past the last pixel, which is discarded at the end.
+    slot = torch.where(keep, pixel, num_pixels)
+    distance = torch.where(keep, distance, torch.inf)
+    nearest = torch.full((num_pixels + 1,), torch.inf, dtype=distance.dtype, device=device)
+    nearest = nearest.scatter_reduce(0, slot, distance, reduce="amin", include_self=True)
+    candidate = torch.where(keep & (distance == nearest[slot]), torch.arange(num_points, device=device), num_points)
+    winner = torch.full((num_pixels + 1,), num_points, dtype=torch.int64, device=device)
+    return winner.scatter_reduce(0, slot, candidate, reduce="amin", include_self=True)[:num_pixels]

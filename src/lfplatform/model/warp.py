@@ -10,7 +10,12 @@ from __future__ import annotations
 
 import torch
 
-from lfplatform.geometry.projection import azimuth_to_column, elevation_to_row, spherical_coordinates
+from lfplatform.geometry.projection import (
+    azimuth_to_column,
+    elevation_to_row,
+    nearest_point_per_pixel,
+    spherical_coordinates,
+)
 from lfplatform.model.blocks import NetworkInputError
 
 
@@ -94,16 +99,8 @@ def warp_to_current_frame(
         lowest, highest = elevation_limits(beam_elevations) if limits is None else limits
         kept = valid.bool() & (ranges > 0) & (elevations >= lowest) & (elevations <= highest)
         image_index = torch.arange(n, device=features.device).view(n, 1, 1)
-        # Dropped points go to one extra slot past the last pixel, which is discarded at the end.
-        target = torch.where(kept, (image_index * h + rows) * w + cols, num_pixels).reshape(-1)
-        ranges = torch.where(kept, ranges, torch.inf).reshape(-1)
-        nearest = torch.full((num_pixels + 1,), torch.inf, device=features.device)
-        nearest = nearest.scatter_reduce(0, target, ranges, reduce="amin", include_self=True)
-        source = torch.arange(num_pixels, device=features.device)
-        is_nearest = kept.reshape(-1) & (ranges == nearest[target])
-        candidate = torch.where(is_nearest, source, num_pixels)
-        winner = torch.full((num_pixels + 1,), num_pixels, device=features.device, dtype=torch.long)
-        winner = winner.scatter_reduce(0, target, candidate, reduce="amin", include_self=True)[:num_pixels]
+        target = ((image_index * h + rows) * w + cols).reshape(-1)
+        winner = nearest_point_per_pixel(target, ranges.reshape(-1), kept.reshape(-1), num_pixels)
     flat = features.permute(0, 2, 3, 1).reshape(num_pixels, c)
     padded = torch.cat([flat, flat.new_zeros(1, c)], dim=0)  # row num_pixels = "nothing landed"
     warped = padded[winner].reshape(n, h, w, c).permute(0, 3, 1, 2)
