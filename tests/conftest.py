@@ -32,11 +32,24 @@ TINY_RUN = [
 ]
 
 
+def group_config(group: str, name: str) -> dict:
+    """The shipped config ``<group>/<name>.yaml``, from lfplatform's configs or an installed plugin's."""
+    from omegaconf import OmegaConf
+
+    from hydra_plugins.lfplatform_searchpath.lfplatform_searchpath import plugin_config_folders
+
+    folders = [REPO / "configs"] + [folder for _, folder in plugin_config_folders()]
+    for folder in folders:
+        path = folder / group / f"{name}.yaml"
+        if path.is_file():
+            return OmegaConf.to_container(OmegaConf.load(path))
+    raise FileNotFoundError(f"no {group}/{name}.yaml in {[str(f) for f in folders]}")
+
+
 @pytest.fixture(autouse=True)
 def _wandb_disabled(monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "disabled")
     monkeypatch.delenv("LFPLATFORM_COMMAND", raising=False)
-    monkeypatch.delenv("LFPLATFORM_FILLED_DEFAULTS", raising=False)
 
 
 @pytest.fixture(scope="session")
@@ -49,7 +62,6 @@ def run_cli(args: list[str], cwd: Path, cache: Path, timeout: float = 600, env: 
     """Run the installed `lfplatform` command in a subprocess; returns the CompletedProcess."""
     full_env = {**os.environ, "WANDB_MODE": "disabled", "LFPLATFORM_CACHE": str(cache), **(env or {})}
     full_env.pop("LFPLATFORM_COMMAND", None)
-    full_env.pop("LFPLATFORM_FILLED_DEFAULTS", None)
     return subprocess.run(
         [LFPLATFORM, *args], cwd=cwd, env=full_env, capture_output=True, text=True, timeout=timeout
     )

@@ -67,13 +67,13 @@ def cli(tmp_path, monkeypatch, capfd, dataset_cache):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("LFPLATFORM_CACHE", str(dataset_cache))
     monkeypatch.setenv("WANDB_MODE", "disabled")
-    for name in ("HYDRA_FULL_ERROR", "LFPLATFORM_VERBOSE", "LFPLATFORM_COMMAND", "LFPLATFORM_FILLED_DEFAULTS"):
+    for name in ("HYDRA_FULL_ERROR", "LFPLATFORM_VERBOSE", "LFPLATFORM_COMMAND"):
         monkeypatch.setenv(name, "")  # so that what main() sets is undone after the test
         monkeypatch.delenv(name)
     monkeypatch.setattr(sys, "argv", ["lfplatform"])
 
     def run(args: list[str]) -> Result:
-        for name in ("LFPLATFORM_COMMAND", "LFPLATFORM_FILLED_DEFAULTS", "LFPLATFORM_VERBOSE"):
+        for name in ("LFPLATFORM_COMMAND", "LFPLATFORM_VERBOSE"):
             os.environ.pop(name, None)
         capfd.readouterr()
         code, handlers = 0, logging.root.handlers[:]
@@ -130,7 +130,7 @@ CONFIG_CASES = [
      ["model.loss.object_weight must be one of object, capped, pixel"]),
     ("model.loss.mean_gradient=beta", [*FIT, "model.loss.mean_gradient=beta"],
      ["model.loss.mean_gradient must be one of kl, equalised"]),
-    ("model/loss=nope", [*FIT, "model/loss=nope"], ["model/loss/nope", "cpu"]),
+    ("model/loss=nope", [*FIT, "model/loss=nope"], ["unknown model/loss 'nope'", "cpu"]),
     ("evaluation.headline_level=LEVEL_3", [*FIT, "evaluation.headline_level=LEVEL_3"],
      ["evaluation.headline_level must name one of evaluation.levels"]),
     ("curriculum.anneal_fraction=0", [*FIT, "curriculum.anneal_fraction=0"], ["anneal_fraction must lie in (0, 1]"]),
@@ -403,7 +403,7 @@ def _logs_config(root: Path, sensor, **overrides) -> dict:
 
 
 def _write(root: Path, split: str, name: str, scene) -> Path:
-    from lfplatform.data.mcap_io import write_scene
+    from lfplatform.data.mcap import write_scene
 
     (root / split).mkdir(parents=True, exist_ok=True)
     return write_scene(scene, root / split / name)
@@ -490,7 +490,7 @@ def test_two_logs_with_one_scene_name_are_an_error_not_a_merge(tmp_path):
 
 def test_two_lazily_indexed_scenes_with_one_name_are_an_error(tmp_path):
     from lfplatform.data.datamodule import DataConfigError, SceneSampleDataset
-    from lfplatform.data.mcap_io import read_scene
+    from lfplatform.data.mcap import read_scene
     from lfplatform.data.samples import SampleBuilder
     from test_samples import SENSOR, make_scene
 
@@ -612,7 +612,7 @@ def _cached_source(cache: Path):
 
 
 def test_a_truncated_cached_scene_is_named_and_simulated_again(tmp_path, caplog):
-    from lfplatform.data.mcap_io import read_scene
+    from lfplatform.data.mcap import read_scene
 
     source = _cached_source(tmp_path)
     paths = source.scenes("val") + source.scenes("train")
@@ -691,11 +691,13 @@ def test_a_trained_run_loads_safely_and_refuses_damaged_or_mismatched_checkpoint
 
 
 def test_metrics_files_are_strict_json():
-    from lfplatform.training.commands import strict_json
+    from lfplatform.json_values import strict_json
 
     text = strict_json({"AP/vehicle": float("nan"), "l2": float("inf"), "n": 3, "t": torch.tensor(0.5), "x": [float("-inf")]})
     assert json.loads(text, parse_constant=lambda name: pytest.fail(f"bare {name}")) == {
         "AP/vehicle": None, "l2": None, "n": 3, "t": 0.5, "x": [None]}
+    with pytest.raises(TypeError, match="cannot write a object to JSON"):
+        strict_json({"x": object()})
 
 
 # ---------------------------------------------------------------------------------------------- paths that escape
@@ -731,12 +733,12 @@ def test_evaluation_uses_the_checkpoints_data_unless_the_command_line_chooses_da
     from hydra.core.global_hydra import GlobalHydra
     from omegaconf import OmegaConf
 
-    from lfplatform.cli import _config_dir
+    from lfplatform import configs_dir
     from lfplatform.training.commands import data_chosen, model_config_for
 
     GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=_config_dir(), version_base="1.3"):
-        cfg = compose(config_name="lfplatform", overrides=["+fusion=proposed", "+curriculum=uncertainty", "+head=vehicle"])
+    with initialize_config_dir(config_dir=configs_dir(), version_base="1.3"):
+        cfg = compose(config_name="lfplatform")
     GlobalHydra.instance().clear()
     trained = OmegaConf.to_container(cfg, resolve=True)
     trained["data"]["source"].update(seed=99, cache_dir="/the/training/machine")
@@ -883,7 +885,7 @@ def test_an_error_in_a_loader_worker_keeps_its_class_and_one_line(tmp_path):
     from torch.utils.data import DataLoader
 
     from lfplatform.data.datamodule import DataConfigError, SampleCollator, SceneSampleDataset
-    from lfplatform.data.mcap_io import read_scene
+    from lfplatform.data.mcap import read_scene
     from lfplatform.data.samples import SampleBuilder
     from test_samples import SENSOR, make_scene
 
@@ -928,7 +930,7 @@ def test_data_generate_killed_with_sigkill_then_rerun(tmp_path, dataset_cache):
     assert again.returncode == 0, again.stderr[-2000:]
     assert f"{32 - written} of 32 scenes simulated" in again.stdout
     assert len(list(out.rglob("*.mcap"))) == 32 and not list(out.rglob(".*.partial"))
-    from lfplatform.data.mcap_io import read_scene
+    from lfplatform.data.mcap import read_scene
 
     for path in sorted(out.rglob("*.mcap")):
         assert len(read_scene(path).sweeps) == 4

@@ -19,17 +19,12 @@ from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.writer import Writer as ProtobufWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from lfplatform.data import mcap_io
-from lfplatform.data.mcap_io import (
-    McapFormatError,
-    McapTopics,
-    quaternion_to_rotation,
-    read_scene,
-    rotation_to_quaternion,
-    write_scene,
-)
+from lfplatform.data.mcap import McapFormatError, McapTopics, read_scene, write_scene
+from lfplatform.data.mcap import writer as mcap_writer
+from lfplatform.geometry.rotations import quaternion_to_rotation, rotation_to_quaternion
+from lfplatform.data.class_colors import CLASS_RGB
 from lfplatform.data.sensor import SensorSpec
-from lfplatform.data.structures import BoxLabels, Scene, Sweep
+from lfplatform.data.structures import CLASS_NAMES, BoxLabels, Scene, Sweep
 
 T0 = 1_700_000_000.0
 
@@ -216,6 +211,9 @@ def test_file_is_chunked_compressed_and_self_describing(tmp_path):
         assert transform.translation.x == scene.sweeps[0].sensor_to_world[0, 3]
         markers = next(iter(reader.iter_decoded_messages(topics=["/markers"]))).decoded_message
         assert len(markers.entities[0].cubes) == len(scene.labels[0])
+        for cube, class_id in zip(markers.entities[0].cubes, scene.labels[0].class_id):  # the figures' colours
+            rgb = CLASS_RGB[CLASS_NAMES[class_id]]
+            assert (cube.color.r, cube.color.g, cube.color.b, cube.color.a) == pytest.approx((*rgb, 0.5))
         annotation = json.loads(next(iter(reader.iter_messages(topics=["/annotations"])))[2].data)
         assert annotation["track_id"] == scene.labels[0].track_id.tolist()
 
@@ -647,7 +645,7 @@ def test_interrupted_write_leaves_no_file(tmp_path, monkeypatch):
     def explode(*args, **kwargs):
         raise OSError("disk full")
 
-    monkeypatch.setattr(mcap_io, "_marker_message", explode)
+    monkeypatch.setattr(mcap_writer, "_marker_message", explode)
     target = tmp_path / "out.mcap"
     with pytest.raises(OSError, match="disk full"):
         write_scene(scene, target)
@@ -656,7 +654,7 @@ def test_interrupted_write_leaves_no_file(tmp_path, monkeypatch):
     monkeypatch.undo()
     write_scene(scene, target)
     before = target.read_bytes()
-    monkeypatch.setattr(mcap_io, "_marker_message", explode)
+    monkeypatch.setattr(mcap_writer, "_marker_message", explode)
     with pytest.raises(OSError):
         write_scene(_scene(np.random.default_rng(15)), target)
     assert target.read_bytes() == before
