@@ -54,11 +54,6 @@ A mistake in what you typed or gave prints one line and exits with code 2; `--ve
 log = logging.getLogger("lfplatform")
 
 
-# study/ still imports this name; lfplatform.configs_dir is the public one (imported from the package, it makes
-# no cli <-> study import circle).
-_config_dir = configs_dir
-
-
 def _defaults_list_groups() -> set[str]:
     """The config groups chosen in the defaults list of configs/lfplatform.yaml (data, model, fusion, ...)."""
     from omegaconf import OmegaConf

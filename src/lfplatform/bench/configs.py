@@ -5,20 +5,14 @@ from __future__ import annotations
 import copy
 import functools
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from lfplatform import configs_dir
 from lfplatform.data.samples import SampleBuilder
 from lfplatform.model.network import LaserFlowNet, build_network
-
-
-def config_dir() -> Path:
-    import lfplatform.configs
-
-    return Path(lfplatform.configs.__file__).resolve().parent
 
 
 @functools.lru_cache(maxsize=16)
@@ -28,7 +22,7 @@ def _composed(overrides: tuple[str, ...]) -> DictConfig:
 
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
+    with initialize_config_dir(config_dir=configs_dir(), version_base=None):
         return compose(config_name="lfplatform", overrides=list(overrides))
 
 
@@ -50,7 +44,7 @@ def model_config(name: str) -> dict[str, Any]:
 
 def build_rv_network(model: str, fusion: str, builder: SampleBuilder, seed: int) -> LaserFlowNet:
     """The range-view network of ``configs/model/<model>.yaml`` with the shipped fusion and vehicle head."""
-    cfg = compose_config([f"model={model}", f"+fusion={fusion}", "+head=vehicle"])
+    cfg = compose_config([f"model={model}", f"fusion={fusion}", "head=vehicle"])
     torch.manual_seed(seed)
     return build_network(
         OmegaConf.to_container(cfg.fusion, resolve=True), OmegaConf.to_container(cfg.model.backbone, resolve=True),

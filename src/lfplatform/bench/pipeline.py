@@ -18,15 +18,10 @@ from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.sim import SimConfig, simulate_scene
 from lfplatform.data.structures import CLASS_NAMES, Scene
 from lfplatform.decode.postprocess import detect_objects
-from lfplatform.inference.streaming import (
-    batch_from_sweeps,
-    sweep_input_from_scene,
-    transform_previous_features,
-    warp_and_concatenate,
-)
-from lfplatform.model.fusion.proposed import SweepFeatureFusion
+from lfplatform.inference.streaming import batch_from_sweeps, sweep_input_from_scene
+from lfplatform.model.fusion.base import SweepFusion
 from lfplatform.model.network import LaserFlowNet
-from lfplatform.model.runtime import memory_format_of, set_memory_format
+from lfplatform.model.runtime import set_memory_format
 
 FUTURE_STEPS = 6  # the shipped data configs' future_steps
 
@@ -48,8 +43,9 @@ def inference_network(model: str, fusion: str, builder: SampleBuilder, seed: int
 class StagedPipeline:
     """One frame's inference split into timed stages, batch 1.
 
-    Stages of a SweepFeatureFusion network: range_images, feature_cnn, transformer, warp, backbone, heads,
-    decode; other fusions have one ``fusion`` stage instead of feature_cnn, transformer and warp. Each stage
+    Stages of a :class:`SweepFusion` network (its named steps encode, transform_previous, warp_and_concatenate):
+    range_images, feature_cnn, transformer, warp, backbone, heads, decode; other fusions have one ``fusion``
+    stage instead of feature_cnn, transformer and warp. Each stage
     reads and writes ``state``; :meth:`run` executes them in order and returns seconds per stage.
     """
 
@@ -60,7 +56,7 @@ class StagedPipeline:
         self.oracle_logits = self._ground_truth_logits()
         fusion = network.fusion
         stages: list[tuple[str, Callable[[dict[str, Any]], None]]] = [("range_images", self._range_images)]
-        if isinstance(fusion, SweepFeatureFusion):
+        if isinstance(fusion, SweepFusion):
             stages += [("feature_cnn", self._feature_cnn), ("transformer", self._transformer), ("warp", self._warp)]
         else:
             stages += [("fusion", self._fusion)]
@@ -85,23 +81,16 @@ class StagedPipeline:
         state["batch"] = batch_from_sweeps(sweeps, builder.num_sweeps, builder.channel_names, self.device)
 
     def _feature_cnn(self, state: dict[str, Any]) -> None:
-        images = state["batch"].images[0]
-        if memory_format_of(self.network) == torch.channels_last:  # as SweepFeatureFusion.forward converts it
-            images = images.contiguous(memory_format=torch.channels_last)
-        state["features"] = self.network.fusion.feature_net(images)
-
-    def _previous_geometry(self, state: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        batch = state["batch"]
-        return batch.xyz[0, 1:], batch.valid[0, 1:], batch.sweep_to_current[0, 1:]
+        state["features"] = self.network.fusion.encode(state["batch"].images[0])
 
     def _transformer(self, state: dict[str, Any]) -> None:
-        state["previous"] = transform_previous_features(
-            self.network.fusion, state["features"][1:], *self._previous_geometry(state)
+        state["previous"] = self.network.fusion.transform_previous(
+            state["features"][1:], *state["batch"].previous_geometry()
         )
 
     def _warp(self, state: dict[str, Any]) -> None:
-        state["fused"] = warp_and_concatenate(
-            self.network.fusion, state["features"][:1], state["previous"], *self._previous_geometry(state)
+        state["fused"] = self.network.fusion.warp_and_concatenate(
+            state["features"][:1], state["previous"], *state["batch"].previous_geometry()
         )
 
     def _fusion(self, state: dict[str, Any]) -> None:

@@ -68,8 +68,13 @@ def main(argv: list[str]) -> int:
     if not Path(lfplatform.__file__).resolve().is_relative_to(tree / "src"):
         raise RuntimeError(f"imported {lfplatform.__file__}, not the tree {tree}")
 
+    # Trees before the network groups joined the defaults list take them appended (+fusion=...).
+    defaults = OmegaConf.to_container(OmegaConf.load(tree / "configs" / "lfplatform.yaml")).get("defaults", [])
+    in_defaults = any(isinstance(item, dict) and "fusion" in item for item in defaults)
+    group = "" if in_defaults else "+"
     overrides = [
-        "+fusion=proposed", "+curriculum=uncertainty", "+head=vehicle", "logger=csv", f"seed={args.seed}",
+        f"{group}fusion=proposed", f"{group}curriculum=uncertainty", f"{group}head=vehicle", "logger=csv",
+        f"seed={args.seed}",
         f"data.source.cache_dir={args.cache}",
         f"data.source.num_scenes={{train: {args.scenes}, val: 1, test: 1}}",
         f"data.source.sim.num_sweeps={args.sweeps}",

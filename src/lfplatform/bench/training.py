@@ -69,7 +69,7 @@ def train_step_flops(datamodule: Any, batch: Any, settings: BenchSettings) -> in
     from lfplatform.losses import LaserFlowLoss
     from lfplatform.registry import CURRICULUM
 
-    cfg = compose_config(["+fusion=proposed", "+head=vehicle", "+curriculum=uncertainty"])
+    cfg = compose_config(["fusion=proposed", "head=vehicle", "curriculum=uncertainty"])
     model = OmegaConf.to_container(cfg.model, resolve=True)
     curriculum_options = OmegaConf.to_container(cfg.curriculum, resolve=True)
     torch.manual_seed(settings.seed)
@@ -129,6 +129,8 @@ def training_section(settings: BenchSettings, log: Callable[[str], None]) -> dic
             "torch_threads": results[0]["torch_threads"], "runtime": results[0]["runtime"],
             "omp_wait_policy": results[0].get("omp_wait_policy"),
         }  # fmt: skip
+    if "current" not in rows:
+        raise RuntimeError(f"the training probe of this checkout failed: {errors.get('current', 'no result')}")
     current = rows["current"]["samples_per_s"]
     for name, row in rows.items():  # current / variant, per round (the rounds ran back to back)
         ratios = [a / b for a, b in zip(rows["current"]["per_round_samples_per_s"], row["per_round_samples_per_s"])]

@@ -8,8 +8,6 @@ from lfplatform.inference.streaming import (
     predict_sequence,
     sweep_input_from_scene,
     sweep_to_current_poses,
-    transform_previous_features,
-    warp_and_concatenate,
 )
 
 __all__ = [
@@ -20,6 +18,4 @@ __all__ = [
     "predict_sequence",
     "sweep_input_from_scene",
     "sweep_to_current_poses",
-    "transform_previous_features",
-    "warp_and_concatenate",
 ]

@@ -148,34 +148,6 @@ def batch_from_sweeps(
     return Batch.from_samples([sample], channel_names, time_steps=1).to(device)
 
 
-def transform_previous_features(
-    fusion: SweepFusion,
-    previous: torch.Tensor,
-    xyz: torch.Tensor,
-    valid: torch.Tensor,
-    sweep_to_current: torch.Tensor,
-) -> torch.Tensor:
-    """:meth:`SweepFusion.transform_previous` of ``fusion``: (N, F, H, W) previous-sweep features -> (N, F, H, W).
-
-    This function and :func:`warp_and_concatenate` name the steps for callers that time them one by one
-    (``lfplatform bench``); they add nothing to the fusion's own methods.
-    """
-    return fusion.transform_previous(previous, xyz, valid, sweep_to_current)
-
-
-def warp_and_concatenate(
-    fusion: SweepFusion,
-    current: torch.Tensor,
-    previous: torch.Tensor,
-    xyz: torch.Tensor,
-    valid: torch.Tensor,
-    sweep_to_current: torch.Tensor,
-) -> torch.Tensor:
-    """:meth:`SweepFusion.warp_and_concatenate` of ``fusion``: current (B, F, H, W) and the transformed previous
-    maps (B S, F, H, W) -> the fused map (B, out_channels, H, W)."""
-    return fusion.warp_and_concatenate(current, previous, xyz, valid, sweep_to_current)
-
-
 def _default_channel_names(in_channels: int) -> tuple[str, ...]:
     for names in (BASE_CHANNELS, BASE_CHANNELS + MAP_CHANNELS):
         if len(names) == in_channels:

@@ -1,7 +1,7 @@
 """The paper's regression loss L_reg: KL divergence between Laplace distributions on box corners over time.
 
 For every foreground pixel (head class > 0 with an object index) the per-pixel outputs are decoded into a
-box trajectory (:func:`lfplatform.decode.trajectories.decode_trajectories`, with theta the point's own
+box trajectory (:func:`lfplatform.geometry.trajectories.decode_trajectories`, with theta the point's own
 azimuth atan2(y, x)), and the four BEV corners of the predicted and ground-truth boxes are compared at every
 step t = 0..T where the ground truth exists:
 

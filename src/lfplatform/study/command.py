@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from lfplatform.cli import _config_dir
+from lfplatform import configs_dir
 from lfplatform.evaluation.tables import ResultsInputError
 from lfplatform.study.definition import StudyDefinitionError, available_studies, load_study
 
@@ -79,7 +79,7 @@ def main(argv: list[str]) -> int:
                 print(f"{key}/seed{seed}: {state}")
             return 0
         logger = _logger_choice(study.common, args.overrides)
-        if not (Path(_config_dir()) / "logger" / f"{logger}.yaml").is_file():
+        if not (Path(configs_dir()) / "logger" / f"{logger}.yaml").is_file():
             raise StudyDefinitionError(f"unknown logger '{logger}'; use logger=wandb, tensorboard or csv")
         if args.background:
             holder = lock_holder(root)

@@ -189,12 +189,12 @@ def log_to_dashboard(study: Study, results, root: Path, logger_name: str, times:
     import matplotlib.image
     from omegaconf import OmegaConf
 
-    from lfplatform.cli import _config_dir
+    from lfplatform import configs_dir
     from lfplatform.evaluation.figures import send_image
     from lfplatform.evaluation.tables import log_results_table
     from lfplatform.training.commands import build_loggers
 
-    logger_cfg = OmegaConf.load(Path(_config_dir()) / "logger" / f"{logger_name}.yaml")
+    logger_cfg = OmegaConf.load(Path(configs_dir()) / "logger" / f"{logger_name}.yaml")
     directory = root / "report"
     directory.mkdir(parents=True, exist_ok=True)
     loggers = build_loggers(OmegaConf.create({"logger": logger_cfg}), directory)
