@@ -53,3 +53,32 @@ def run_cli(args: list[str], cwd: Path, cache: Path, timeout: float = 600, env: 
     return subprocess.run(
         [LFPLATFORM, *args], cwd=cwd, env=full_env, capture_output=True, text=True, timeout=timeout
     )
+
+
+@pytest.fixture(scope="session")
+def trained_checkpoint(dataset_cache, tmp_path_factory):
+    """(checkpoint path, module, data module) of a tiny model trained for 2 steps in-process and saved as
+    `lfplatform fit` saves last.ckpt."""
+    import lightning as L
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from lfplatform.cli import _config_dir
+    from lfplatform.training import commands
+
+    overrides = ["+fusion=proposed", "+curriculum=uncertainty", "+head=vehicle", "data=sim_small",
+                 f"data.source.cache_dir={dataset_cache}",
+                 *[item for item in TINY_RUN if not item.startswith(("trainer.", "logger="))]]
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=_config_dir(), version_base="1.3"):
+        cfg = compose(config_name="lfplatform", overrides=overrides)
+    GlobalHydra.instance().clear()
+    L.seed_everything(0)
+    datamodule = commands.build_datamodule(cfg)
+    module = commands.build_module(cfg, datamodule)
+    trainer = L.Trainer(max_steps=2, limit_val_batches=0, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, accelerator="cpu")
+    trainer.fit(module, datamodule=datamodule)
+    path = tmp_path_factory.mktemp("trained") / "last.ckpt"
+    trainer.save_checkpoint(str(path))
+    return path, module.eval(), datamodule

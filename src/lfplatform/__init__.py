@@ -13,3 +13,12 @@ __version__ = "0.1.0"
 OMP_WAIT_POLICY_SET = _os.environ.get("LFPLATFORM_OMP_PASSIVE", "1") != "0" and "OMP_WAIT_POLICY" not in _os.environ
 if OMP_WAIT_POLICY_SET:
     _os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+
+
+def __getattr__(name: str):
+    # `lfplatform.load_model` without importing torch when only the CLI (or the version) is wanted
+    if name in ("load_model", "LoadedModel"):
+        from lfplatform.inference import loaded_model
+
+        return getattr(loaded_model, name)
+    raise AttributeError(f"module 'lfplatform' has no attribute {name!r}")

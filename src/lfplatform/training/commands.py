@@ -175,41 +175,15 @@ def build_datamodule(cfg: DictConfig):
 
 
 def build_module(cfg: DictConfig, datamodule) -> "LaserFlowModule":
-    from lfplatform.losses import LaserFlowLoss
-    from lfplatform.model.network import build_network
-    from lfplatform.model.runtime import RuntimeConfig, configure_network
-    from lfplatform.registry import CURRICULUM
-    from lfplatform.training.module import LaserFlowModule
+    """The module of the composed config for the data module's input layout (see
+    :func:`lfplatform.training.restore.module_from_config`); the loader workers get ``trainer.runtime.loader_nice``."""
+    from lfplatform.model.runtime import RuntimeConfig
+    from lfplatform.training.restore import module_from_config
 
-    fusion_cfg, head_cfg = _container(cfg.fusion), _container(cfg.head)
-    curriculum_cfg = dict(_container(cfg.curriculum))
-    model_cfg = _container(cfg.model)
-    network = build_network(
-        fusion_cfg,
-        model_cfg["backbone"],
-        head_cfg,
-        in_channels=datamodule.in_channels,
-        num_sweeps=datamodule.num_sweeps,
-        num_time_steps=datamodule.time_steps,
-        sensor=datamodule.sensor,
-    )
-    runtime = RuntimeConfig.from_config(_container(cfg.trainer).get("runtime"))  # speed only: format, threads
-    configure_network(network, runtime)
+    config = OmegaConf.to_container(cfg, resolve=True)
+    runtime = RuntimeConfig.from_config(config["trainer"].get("runtime"))  # speed only: format, threads
     datamodule.loader_worker_nice = runtime.loader_nice
-    curriculum = CURRICULUM.get(curriculum_cfg.pop("name"))(num_time_steps=datamodule.time_steps, **curriculum_cfg)
-    loss = LaserFlowLoss(**model_cfg["loss"])
-    return LaserFlowModule(
-        network,
-        curriculum,
-        loss,
-        network.head.classes,
-        future_interval=datamodule.future_interval,
-        optimizer=model_cfg["optimizer"],
-        scheduler=model_cfg["scheduler"],
-        postprocess=model_cfg["postprocess"],
-        evaluation=_container(cfg.evaluation),
-        config=OmegaConf.to_container(cfg, resolve=True),
-    )
+    return module_from_config(config, datamodule)
 
 
 def build_loggers(cfg: DictConfig, run_dir: Path) -> list:

@@ -94,6 +94,17 @@ class LaserFlowModule(L.LightningModule):
             raise EvaluationConfigError(f"diagnostics.grad_norm_every must be >= 0 (0: off), got {self.grad_norm_every}")
         self._build_metrics()
 
+    @classmethod
+    def load_from_checkpoint(cls, checkpoint_path, map_location=None, strict: bool = True) -> "LaserFlowModule":
+        """The module of a checkpoint that ``lfplatform fit`` wrote, rebuilt from the run config stored in it, with
+        its weights, in eval mode (read with ``torch.load(weights_only=True)``; see
+        :func:`lfplatform.training.restore.module_from_checkpoint`). Replaces Lightning's version, which would
+        call the constructor with the stored hyperparameters (the network, loss and curriculum are not among them).
+        """
+        from lfplatform.training.restore import module_from_checkpoint
+
+        return module_from_checkpoint(checkpoint_path, map_location=map_location, strict=strict)
+
     # ------------------------------------------------------------------ metrics
     def _build_metrics(self) -> None:
         """One AP and one forecast metric per difficulty level (``evaluation.levels``: name -> fewest points at
