@@ -1,5 +1,5 @@
 """The ``lfplatform`` command: ``fit | validate | test | predict`` and ``data generate`` (Hydra apps),
-``plugins list``, ``bench`` and ``ablate``.
+``plugins list``, ``bench``, ``ablate`` and ``export``.
 
 The subcommand is kept in the environment variable ``LFPLATFORM_COMMAND`` and removed from ``sys.argv``
 before Hydra parses it: Lightning's DDP launcher re-executes ``sys.argv`` for ranks > 0, and those
@@ -27,7 +27,7 @@ from lfplatform.errors import USER_ERROR_EXIT_CODE, UserError, one_line
 COMMAND_ENV = "LFPLATFORM_COMMAND"
 VERBOSE_ENV = "LFPLATFORM_VERBOSE"
 HYDRA_COMMANDS = ("fit", "validate", "test", "predict", "data")
-COMMANDS = HYDRA_COMMANDS + ("plugins", "bench", "ablate")
+COMMANDS = HYDRA_COMMANDS + ("plugins", "bench", "ablate", "export")
 # Config groups that are not in the primary defaults list (so that ``+fusion=...`` works as typed) and the
 # choice filled in when the user gives none.
 APPENDED_GROUPS = {"fusion": "proposed", "curriculum": "uncertainty", "head": "vehicle"}
@@ -44,6 +44,8 @@ commands:
   plugins list   list the registered fusion, curriculum, head and source parts and where they come from
   ablate         the reproduction study: train and test the paper's ablation rows on data=simbench over
                  seeds (resumable, --background) and write the tables (`lfplatform ablate --help`)
+  export         write a checkpoint's network as ONNX or a torch.export program, checked against eager
+                 (`lfplatform export --help`)
   bench          measure latency per stage, streaming vs full, throughput, FLOP/s, RV vs BEV range scaling
                  (`lfplatform bench --help` for its options)
 
@@ -268,6 +270,10 @@ def _main(args: list[str]) -> None:
         from lfplatform.study.command import main as ablate_main
 
         sys.exit(ablate_main(args))
+    if command == "export":
+        from lfplatform.export.command import main as export_main
+
+        sys.exit(export_main(args))
     if command == "bench":
         from lfplatform.bench.run import main as bench_main
 

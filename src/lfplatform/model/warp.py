@@ -31,6 +31,17 @@ def elevation_limits(beam_elevations: torch.Tensor) -> tuple[float, float]:
     return float(beam_elevations[-1]) - bottom_half_spacing, float(beam_elevations[0]) + top_half_spacing
 
 
+def _limit_tensors(beam_elevations: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`elevation_limits` as 0-d tensors on the table's device: nothing is read back to the host, so a
+    caller without precomputed limits neither waits for the device nor stops ``torch.export`` at a
+    data-dependent ``float()``."""
+    if beam_elevations.shape[0] < 2:
+        infinity = beam_elevations.new_tensor(float("inf"))
+        return -infinity, infinity
+    top, bottom = beam_elevations[0], beam_elevations[-1]
+    return bottom - 0.5 * (beam_elevations[-2] - bottom), top + 0.5 * (top - beam_elevations[1])
+
+
 def _check_shapes(
     features: torch.Tensor, xyz: torch.Tensor, valid: torch.Tensor, sweep_to_current: torch.Tensor,
     beam_elevations: torch.Tensor, width: int,
@@ -72,8 +83,8 @@ def warp_to_current_frame(
         sweep_to_current: (N, 4, 4) P_0 P_s^-1 of each image.
         beam_elevations: (H,) radians, row order (row 0 highest) of the current sensor.
         width: W, columns per revolution of the current image.
-        limits: ``elevation_limits(beam_elevations)``, computed once by the caller (reading them from a
-            device tensor on every call would wait for the device); None computes them here.
+        limits: ``elevation_limits(beam_elevations)`` as Python floats, computed once by the caller; None
+            computes them here as tensors (no read back to the host, see :func:`_limit_tensors`).
 
     Returns:
         warped (N, C, H, W): features of the nearest point landing on each current pixel, 0 where none does;
@@ -91,7 +102,7 @@ def warp_to_current_frame(
         ranges, azimuths, elevations = spherical_coordinates(moved)
         rows = elevation_to_row(elevations, beam_elevations.to(moved.device, torch.float32))
         cols = azimuth_to_column(azimuths, w)
-        lowest, highest = elevation_limits(beam_elevations) if limits is None else limits
+        lowest, highest = _limit_tensors(beam_elevations.to(moved.device, torch.float32)) if limits is None else limits
         kept = valid.bool() & (ranges > 0) & (elevations >= lowest) & (elevations <= highest)
         image_index = torch.arange(n, device=features.device).view(n, 1, 1)
         # Dropped points go to one extra slot past the last pixel, which is discarded at the end.

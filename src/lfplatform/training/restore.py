@@ -105,7 +105,7 @@ def module_from_checkpoint(path: str | os.PathLike, map_location: str | torch.de
 
     path = Path(path).expanduser()
     if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
+        raise CheckpointError(f"ckpt_path={path}: no such checkpoint file")
     checkpoint = load_checkpoint(path)
     config = checkpoint["hyper_parameters"]["config"]
     missing = [key for key in ("data", "fusion", "curriculum", "head", "model", "evaluation") if key not in config]

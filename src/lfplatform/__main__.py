@@ -1,0 +1,5 @@
+"""``python -m lfplatform``: the ``lfplatform`` command."""
+
+from lfplatform.cli import main
+
+main()
