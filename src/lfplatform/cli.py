@@ -150,6 +150,9 @@ def _run_hydra(command: str) -> None:
     @hydra.main(config_path=_config_dir(), config_name="lfplatform", version_base="1.3")
     def app(cfg: DictConfig) -> None:
         from lfplatform.training import commands
+        from lfplatform.training.console import configure_console_logging
+
+        configure_console_logging()  # each log line once (Hydra's handler), no tips
 
         try:
             commands.run(command, cfg)

@@ -26,7 +26,7 @@ import json
 import logging
 import os
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from lfplatform.atomic_files import remove_partials, write_text_atomic
 from lfplatform.data.mcap_io import McapFormatError, read_scene, write_scene
@@ -62,6 +62,8 @@ class _SimulatedDataset:
         self.root, self.sensor, self.sim, self.seed = root, sensor, sim, seed
         self.counts, self.workers, self.description = dict(counts), workers, description
         self.simulated = 0  # scenes simulated by this object (generation and repairs)
+        # progress(split, scenes done, scenes to simulate) after each scene a generation writes (data generate)
+        self.progress: Callable[[str, int, int], None] | None = None
 
     def manifest(self, split: str) -> dict[str, Any] | None:
         path = self.root / split / MANIFEST
@@ -176,6 +178,8 @@ class _SimulatedDataset:
             num_sweeps[i] = len(scene.sweeps)
             sizes.append((split_dir / _scene_file(split, i)).stat().st_size)
             self.simulated += 1
+            if self.progress is not None:
+                self.progress(split, len(sizes), len(indices))
         return num_sweeps, sizes
 
     def _generate(self, split: str, split_dir: Path) -> dict[str, Any]:
@@ -345,20 +349,23 @@ class SimulatorSource:
 
 
 def generate_dataset(source_options: Mapping[str, Any], sensor: SensorSpec, out_dir: str | Path,
-                     stats: dict[str, int] | None = None) -> Path:
+                     stats: dict[str, int] | None = None,
+                     progress: Callable[[str, int, int], None] | None = None) -> Path:
     """Simulate every split of a simulator source's options into ``out_dir/<split>/`` (resumable).
 
     ``cache_dir`` in the options is ignored: ``out_dir`` is the dataset folder. A folder made with other options,
     or holding other files, is refused (:class:`SourceConfigError`); one made with these options is completed
     (missing or damaged scenes simulated again). Returns ``out_dir``, and fills ``stats`` with ``simulated`` and
     ``scenes`` counts; read the result back with the ``mcap`` source (``root: out_dir``,
-    ``splits: {train: "train/*.mcap", ...}``).
+    ``splits: {train: "train/*.mcap", ...}``). ``progress(split, done, total)`` is called after each scene
+    simulated.
     """
     out_dir = Path(out_dir).expanduser()
     out_dir.mkdir(parents=True, exist_ok=True)
     options = {k: v for k, v in source_options.items() if k != "cache_dir"}
     dataset = _SimulatedDataset(out_dir, sensor, *_parse_options(options, sensor))
     dataset.check_folder()  # a folder made with other options, or holding other files, is refused
+    dataset.progress = progress
     for split in SPLITS:
         dataset.ensure(split)
     if stats is not None:

@@ -196,9 +196,10 @@ def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
         if mode == "auto":
             mode = os.environ.get("WANDB_MODE") or ("online" if _wandb_account_configured() else "offline")
         if mode != "disabled":
-            loggers.append(
-                WandbLogger(project=cfg.logger.project, save_dir=str(run_dir), name=run_dir.name, mode=mode)
-            )
+            wandb_logger = WandbLogger(project=cfg.logger.project, save_dir=str(run_dir), name=run_dir.name, mode=mode)
+            # Lightning always passes wandb's removed `anonymous` setting (None), which wandb warns about at init
+            wandb_logger._wandb_init.pop("anonymous", None)
+            loggers.append(wandb_logger)
     elif kind == "tensorboard":
         loggers.append(TensorBoardLogger(save_dir=str(run_dir), name="tensorboard", version=""))
     elif kind != "csv":
@@ -219,14 +220,16 @@ _TRAINER_COUNTS = {"max_steps", "min_steps", "max_epochs", "min_epochs", "log_ev
 
 
 def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
-    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint, RichModelSummary, RichProgressBar
+    from lightning.pytorch.callbacks import LearningRateMonitor, ModelCheckpoint
 
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
     from lfplatform.curriculum.callback import AlphaAnnealing
     from lfplatform.training.checkpointing import LastCheckpoint, TrainingCounters
+    from lfplatform.training.console import ModelSummaryTable, progress_callback
 
-    callbacks: list = [RichProgressBar(leave=True)]
+    # a terminal gets Rich's bar, other output (SLURM, nohup) a line every log_every_n_steps steps
+    callbacks: list = [progress_callback(int(cfg.trainer.get("log_every_n_steps") or 50))]
     if command == "fit":
         every = cfg.get("checkpoint_every_n_steps")
         if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 0):
@@ -246,7 +249,7 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
             TrainingCounters(),  # the non-finite-loss counter goes on counting after a resume
             AlphaAnnealing(),
             LearningRateMonitor(logging_interval="step"),
-            RichModelSummary(max_depth=2),
+            ModelSummaryTable(max_depth=2),
         ]
     trainer_kwargs = dict(_container(cfg.trainer))
     trainer_kwargs.pop("runtime", None)  # not a Trainer argument: applied to the network by build_module
@@ -452,13 +455,16 @@ def predict(cfg, trainer, module, datamodule, checkpoint: dict[str, Any] | None,
     network = module.network.to("cuda" if use_cuda else "cpu").eval()
     datamodule.predict_split = str(cfg.input)
     builder = datamodule.predict_builder()
+    from lfplatform.training.console import ItemProgress
+
     frames, timestamps = [], {}
-    with torch.no_grad():
-        for scene in datamodule.predict_scenes():
+    with torch.no_grad(), ItemProgress() as progress:
+        for count, scene in enumerate(datamodule.predict_scenes(), start=1):
             for frame in predict_sequence(network, scene, builder, module.postprocess_cfg):
                 sweep_index = int(frame["frame_id"].rsplit(":", 1)[1])
                 timestamps[frame["frame_id"]] = float(scene.sweeps[sweep_index].timestamp)
                 frames.append(frame)
+            progress.update(f"predict {datamodule.predict_split}", count, None, f"scenes, {len(frames)} frames")
     count = write_prediction_log(
         output, frames, class_names=module.classes, time_step=module.future_interval, frame_timestamps=timestamps
     )
@@ -476,9 +482,14 @@ def generate_data(cfg: DictConfig) -> None:
         raise ConfigValueError(
             f"data generate writes simulated datasets; data={data_cfg['source']['name']} is not simulated"
         )
+    from lfplatform.training.console import ItemProgress
+
     options = {k: v for k, v in data_cfg["source"].items() if k != "name"}
     stats: dict[str, int] = {}
-    path = generate_dataset(options, resolve_sensor(data_cfg["sensor"]), Path(cfg.out), stats=stats)
+    with ItemProgress() as progress:
+        path = generate_dataset(options, resolve_sensor(data_cfg["sensor"]), Path(cfg.out), stats=stats,
+                                progress=lambda split, done, total: progress.update(f"simulating {split}", done, total,
+                                                                                    "scenes"))
     if stats["simulated"] == 0:
         print(f"dataset already complete at {Path(path).resolve()} ({stats['scenes']} scenes); nothing simulated")
     else:
