@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import json
 import math
 import logging
@@ -191,7 +192,10 @@ def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
 
     loggers: list = [CSVLogger(save_dir=str(run_dir), name="csv", version="")]
     kind = cfg.logger.name
-    if kind == "wandb":
+    if kind == "wandb" and importlib.util.find_spec("wandb") is None:
+        log.info("logger=wandb: wandb is not installed (pip install 'lfplatform[wandb]'); logging to csv only "
+                 "(logger=tensorboard for a dashboard without it)")
+    elif kind == "wandb":
         mode = cfg.logger.get("mode", "auto")
         if mode == "auto":
             mode = os.environ.get("WANDB_MODE") or ("online" if _wandb_account_configured() else "offline")
