@@ -27,11 +27,13 @@ are required (any numeric type, cast to float32); ``intensity`` (zeros when abse
 ``metadata["missing_fields"]``); ``ring`` (integer types); ``t`` or ``time`` (float types are seconds,
 integer types nanoseconds, after the sweep start; zeros when absent); ``track`` (labelled logs only);
 every other field becomes a float32 ``Sweep.fields`` entry (``name_i`` for a field of count > 1).
-Poses come from ``foxglove.FrameTransform``/``FrameTransforms``, ``tf2_msgs/msg/TFMessage`` or
-``geometry_msgs/msg/TransformStamped``: the transforms whose child frame is the cloud's frame, looked up at
-each sweep stamp (exact match, else translation lerp + rotation slerp between the neighbouring poses).
-When the point-cloud or pose topic has its default name and is absent, the only topic with a matching schema
-is used instead (a name set to something else must exist).
+Poses come from ``foxglove.FrameTransform``/``FrameTransforms``, ``tf2_msgs/msg/TFMessage``,
+``geometry_msgs/msg/TransformStamped`` or ``nav_msgs/msg/Odometry`` on the pose topic, with the latched
+transforms of ``/tf_static`` when present: the chain from the root of the cloud frame's transform tree down to
+it, static links constant and dynamic ones looked up at each sweep stamp (exact match, else translation lerp
++ rotation slerp between the neighbouring poses; :mod:`lfplatform.data.transform_tree`). ``Scene.frame_id`` is
+the cloud's frame. When the point-cloud or pose topic has its default name and is absent, the only topic with
+a matching schema (other than the static one) is used instead (a name set to something else must exist).
 The sensor comes from the ``lfplatform.sensor`` record, else the ``sensor`` argument. ``Scene.metadata`` is
 the stored generator metadata (JSON: tuples come back as lists) plus ``skipped_sweeps``,
 ``dropped_invalid_points`` and ``missing_fields`` where they apply; the name is the stored one, else the
@@ -91,6 +93,7 @@ from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 from lfplatform.atomic_files import atomic_open
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import CLASS_NAMES, BoxLabels, Scene, Sweep
+from lfplatform.data.transform_tree import chain_poses, poses_to_matrices, quaternion_to_rotation  # noqa: F401 (public here too)
 from lfplatform.errors import UserError
 
 FORMAT_VERSION = "1"
@@ -148,6 +151,7 @@ _POSE_SCHEMAS = {
     "foxglove.FrameTransforms": "protobuf",
     "tf2_msgs/msg/TFMessage": "cdr",
     "geometry_msgs/msg/TransformStamped": "cdr",
+    "nav_msgs/msg/Odometry": "cdr",
 }
 _RESERVED_FIELDS = ("x", "y", "z", "intensity", "ring", "t", "time", "track")
 _TIME_FIELDS = ("t", "time")
@@ -181,9 +185,10 @@ class McapTopics:
     """Topic names of the four streams of a log."""
 
     lidar: str = "/lidar"
-    poses: str = "/tf"
+    poses: str = "/tf"  # transforms, or nav_msgs/Odometry
     annotations: str = "/annotations"
     markers: str = "/markers"
+    static_poses: str = "/tf_static"  # latched transforms, read when the log has the topic
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -212,46 +217,6 @@ def rotation_to_quaternion(rotation: np.ndarray) -> np.ndarray:
     quaternion = candidates[np.arange(len(m)), case]
     quaternion /= np.linalg.norm(quaternion, axis=1, keepdims=True)
     return np.where(quaternion[:, 3:] < 0, -quaternion, quaternion)
-
-
-def quaternion_to_rotation(quaternion: np.ndarray) -> np.ndarray:
-    """(K, 4) quaternions x, y, z, w (normalised here) -> (K, 3, 3) rotation matrices."""
-    q = quaternion / np.linalg.norm(quaternion, axis=1, keepdims=True)
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], 1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], 1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1),
-        ],
-        1,
-    )
-
-
-def _slerp(q0: np.ndarray, q1: np.ndarray, fraction: np.ndarray) -> np.ndarray:
-    """(K, 4), (K, 4), (K,) -> (K, 4) unit quaternions on the short arc from q0 to q1."""
-    q0 = q0 / np.linalg.norm(q0, axis=1, keepdims=True)
-    q1 = q1 / np.linalg.norm(q1, axis=1, keepdims=True)
-    dot = np.sum(q0 * q1, axis=1)
-    q1 = np.where(dot[:, None] < 0, -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin_theta = np.sin(theta)
-    nearly_equal = sin_theta < 1e-9
-    safe_sin = np.where(nearly_equal, 1.0, sin_theta)
-    w0 = np.where(nearly_equal, 1.0 - fraction, np.sin((1.0 - fraction) * theta) / safe_sin)
-    w1 = np.where(nearly_equal, fraction, np.sin(fraction * theta) / safe_sin)
-    q = w0[:, None] * q0 + w1[:, None] * q1
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
-def _poses_to_matrices(translation: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
-    """(K, 3), (K, 4) -> (K, 4, 4) float64 SE(3)."""
-    matrices = np.zeros((len(translation), 4, 4), dtype=np.float64)
-    matrices[:, :3, :3] = quaternion_to_rotation(quaternion)
-    matrices[:, :3, 3] = translation
-    matrices[:, 3, 3] = 1.0
-    return matrices
 
 
 # ---------------------------------------------------------------------------------------------------------
@@ -641,7 +606,7 @@ def _decode_foxglove_cloud(ctx: _Context, topic: str, message: Any, log_time: in
         if not identity:
             if not np.linalg.norm(quaternion) > 0:
                 raise ctx.error(topic, "point cloud pose has a zero quaternion; set orientation w=1 for identity")
-            origin = _poses_to_matrices(translation, quaternion)[0]
+            origin = poses_to_matrices(translation, quaternion)[0]
     return _Cloud(_stamp_ns(message.timestamp, log_time), log_time, message.frame_id, table, True, origin)
 
 
@@ -674,11 +639,19 @@ def _decode_ros_cloud(ctx: _Context, topic: str, message: Any, log_time: int) ->
 
 
 def _decode_transforms(schema_name: str, message: Any, log_time: int) -> list[_Transform]:
-    """Transforms of one foxglove.FrameTransform(s), tf2_msgs/TFMessage or geometry_msgs/TransformStamped."""
+    """Transforms of one foxglove.FrameTransform(s), tf2_msgs/TFMessage, geometry_msgs/TransformStamped or
+    nav_msgs/Odometry (its pose: header frame -> child frame)."""
     batched = schema_name in ("foxglove.FrameTransforms", "tf2_msgs/msg/TFMessage")
     items = list(message.transforms) if batched else [message]
     transforms = []
     for item in items:
+        if schema_name == "nav_msgs/msg/Odometry":
+            position, rotation = item.pose.pose.position, item.pose.pose.orientation
+            transforms.append(_Transform(
+                _stamp_ns(item.header.stamp, log_time), item.header.frame_id, item.child_frame_id,
+                (position.x, position.y, position.z), (rotation.x, rotation.y, rotation.z, rotation.w),
+            ))
+            continue
         if hasattr(item, "parent_frame_id"):  # foxglove
             translation, rotation = item.translation, item.rotation
             stamp = _stamp_ns(item.timestamp, log_time)
@@ -776,10 +749,11 @@ class _Log:
 
 
 def _resolve_topic(ctx: _Context, table: dict[str, tuple[str, str]], wanted: str, accepted: dict[str, str],
-                   role: str, field_name: str, *, explicit: bool) -> str:
-    """The topic to read for ``role``: ``wanted`` or, when not explicit, the only topic of an accepted schema."""
+                   role: str, field_name: str, *, explicit: bool, exclude: tuple[str, ...] = ()) -> str:
+    """The topic to read for ``role``: ``wanted`` or, when not explicit, the only topic of an accepted schema
+    (other than ``exclude``)."""
     if wanted not in table and not explicit:
-        candidates = sorted(topic for topic, (schema, _) in table.items() if schema in accepted)
+        candidates = sorted(topic for topic, (schema, _) in table.items() if schema in accepted and topic not in exclude)
         if len(candidates) == 1:
             wanted = candidates[0]
     if wanted not in table:
@@ -937,56 +911,6 @@ def _parse_annotation(ctx: _Context, topic: str, payload: bytes, log_time: int) 
     return stamp, arrays
 
 
-def _lookup_poses(transforms: list[_Transform], stamps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pose of each stamp: exact match or interpolation. (S,) int64 ns -> ((S, 4, 4) float64, (S,) bool found)."""
-    times = np.array([t.stamp_ns for t in transforms], dtype=np.int64)
-    translations = np.array([t.translation for t in transforms], dtype=np.float64)
-    quaternions = np.array([t.rotation for t in transforms], dtype=np.float64)
-    order = np.argsort(times, kind="stable")
-    times, translations, quaternions = times[order], translations[order], quaternions[order]
-    matrices = np.zeros((len(stamps), 4, 4), dtype=np.float64)
-    upper = np.searchsorted(times, stamps, side="left")
-    exact = (upper < len(times)) & (times[np.minimum(upper, len(times) - 1)] == stamps)
-    inside = ~exact & (upper > 0) & (upper < len(times))
-    if exact.any():
-        index = upper[exact]
-        matrices[exact] = _poses_to_matrices(translations[index], quaternions[index])
-    if inside.any():
-        hi = upper[inside]
-        lo = hi - 1
-        fraction = (stamps[inside] - times[lo]).astype(np.float64) / (times[hi] - times[lo]).astype(np.float64)
-        translation = translations[lo] + fraction[:, None] * (translations[hi] - translations[lo])
-        quaternion = _slerp(quaternions[lo], quaternions[hi], fraction)
-        matrices[inside] = _poses_to_matrices(translation, quaternion)
-    return matrices, exact | inside
-
-
-def _select_transforms(ctx: _Context, topic: str, transforms: list[_Transform], child: str) -> list[_Transform]:
-    if not transforms:
-        raise ctx.error(topic, "pose topic has no transforms; the log needs sensor poses")
-    selected = [t for t in transforms if t.child == child]
-    if not selected:
-        children = ", ".join(sorted({t.child for t in transforms}))
-        raise ctx.error(
-            topic,
-            f"no transform with child frame '{child}' (the point cloud frame); child frames present: {children}",
-        )
-    parents = sorted({t.parent for t in selected})
-    if len(parents) > 1:
-        raise ctx.error(topic, f"frame '{child}' has several parents ({', '.join(parents)}); poses are ambiguous")
-    quaternions = np.array([t.rotation for t in selected], dtype=np.float64)
-    if not (np.isfinite(quaternions).all() and (np.linalg.norm(quaternions, axis=1) > 1e-9).all()):
-        raise ctx.error(topic, f"a transform of frame '{child}' has a zero or non-finite rotation quaternion")
-    by_stamp: dict[int, _Transform] = {}
-    for transform in selected:
-        previous = by_stamp.setdefault(transform.stamp_ns, transform)
-        if (previous.translation, previous.rotation) != (transform.translation, transform.rotation):
-            raise ctx.error(
-                topic, f"two different transforms of frame '{child}' at {transform.stamp_ns} ns; remove the duplicate"
-            )
-    return list(by_stamp.values())
-
-
 def read_scene(path: str | os.PathLike, *, topics: McapTopics | None = None, sensor: SensorSpec | None = None,
                require_labels: bool = False) -> Scene:
     """Read one MCAP log as a Scene (see the module docstring for formats, field mapping and errors).
@@ -1025,7 +949,12 @@ def read_scene(path: str | os.PathLike, *, topics: McapTopics | None = None, sen
         lidar_topic = _resolve_topic(ctx, table, topics.lidar, _POINT_CLOUD_SCHEMAS, "point-cloud", "lidar",
                                      explicit=topics.lidar != defaults.lidar)
         pose_topic = _resolve_topic(ctx, table, topics.poses, _POSE_SCHEMAS, "pose", "poses",
-                                    explicit=topics.poses != defaults.poses)
+                                    explicit=topics.poses != defaults.poses, exclude=(topics.static_poses,))
+        static_topic = None
+        if topics.static_poses in table and topics.static_poses != pose_topic:
+            static_schemas = {k: v for k, v in _POSE_SCHEMAS.items() if k != "nav_msgs/msg/Odometry"}
+            static_topic = _resolve_topic(ctx, table, topics.static_poses, static_schemas, "static transform",
+                                          "static_poses", explicit=True)
         labelled = topics.annotations in table
         if labelled:
             _resolve_topic(ctx, table, topics.annotations, {ANNOTATION_SCHEMA_NAME: "json"}, "annotation",
@@ -1044,11 +973,15 @@ def read_scene(path: str | os.PathLike, *, topics: McapTopics | None = None, sen
             decode_cloud(ctx, lidar_topic, decoded, message.log_time)
             for _, message, decoded in log.messages(lidar_topic, decode=True)
         ]
-        transforms = [
-            transform
-            for schema, message, decoded in log.messages(pose_topic, decode=True)
-            for transform in _decode_transforms(schema.name, decoded, message.log_time)
-        ]
+        transforms, static = (
+            [
+                transform
+                for schema, message, decoded in log.messages(topic, decode=True)
+                for transform in _decode_transforms(schema.name, decoded, message.log_time)
+            ]
+            if topic is not None else []
+            for topic in (pose_topic, static_topic)
+        )
         annotations: dict[int, dict[str, np.ndarray]] = {}
         if labelled:
             for _, message, _ in log.messages(topics.annotations, decode=False):
@@ -1059,13 +992,14 @@ def read_scene(path: str | os.PathLike, *, topics: McapTopics | None = None, sen
                     )
                 annotations[stamp] = arrays
 
-    return _assemble(ctx, path, lidar_topic, pose_topic, topics.annotations, clouds, transforms, annotations,
+    return _assemble(ctx, path, lidar_topic, pose_topic, topics.annotations, clouds, transforms, static, annotations,
                      labelled, sensor, metadata)
 
 
 def _assemble(ctx: _Context, path: Path, lidar_topic: str, pose_topic: str, annotation_topic: str,
-              clouds: list[_Cloud], transforms: list[_Transform], annotations: dict[int, dict[str, np.ndarray]],
-              labelled: bool, sensor: SensorSpec, metadata: dict[str, dict[str, Any]]) -> Scene:
+              clouds: list[_Cloud], transforms: list[_Transform], static: list[_Transform],
+              annotations: dict[int, dict[str, np.ndarray]], labelled: bool, sensor: SensorSpec,
+              metadata: dict[str, dict[str, Any]]) -> Scene:
     if not clouds:
         raise ctx.error(lidar_topic, "point-cloud topic has no messages")
     clouds = sorted(clouds, key=lambda cloud: cloud.log_time_ns)
@@ -1081,9 +1015,9 @@ def _assemble(ctx: _Context, path: Path, lidar_topic: str, pose_topic: str, anno
     frames = sorted({cloud.frame_id for cloud in clouds})
     if len(frames) > 1:
         raise ctx.error(lidar_topic, f"point clouds in several frames ({', '.join(frames)}); split the log per sensor")
-    selected = _select_transforms(ctx, pose_topic, transforms, frames[0])
-    poses, has_pose = _lookup_poses(selected, stamps)
-    pose_span = (min(t.stamp_ns for t in selected) / 1e9, max(t.stamp_ns for t in selected) / 1e9)
+    located = chain_poses(lambda message: ctx.error(pose_topic, message), transforms, static, frames[0], stamps)
+    poses, has_pose = located.poses, located.found
+    pose_span = (located.span_ns[0] / 1e9, located.span_ns[1] / 1e9) if located.span_ns else None
 
     sweeps: list[Sweep] = []
     labels: list[BoxLabels] = []
@@ -1128,4 +1062,4 @@ def _assemble(ctx: _Context, path: Path, lidar_topic: str, pose_topic: str, anno
         scene_metadata["missing_fields"] = sorted(missing_fields)
     name = metadata.get(SCENE_METADATA, {}).get("name", path.stem)
     return Scene(name=str(name), sensor=sensor, sweeps=sweeps, labels=labels if labelled else None,
-                 metadata=scene_metadata)
+                 metadata=scene_metadata, frame_id=frames[0])

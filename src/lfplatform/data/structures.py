@@ -88,6 +88,8 @@ class Scene:
             for an unlabelled sweep of a partially labelled log (nuScenes labels its 2 Hz keyframes only);
             samples then sit on labelled sweeps and futures come from labelled sweeps.
         metadata: free-form provenance (generator config, source file, ...).
+        frame_id: the coordinate frame of the sweeps' points in the log they come from (a ROS 2 cloud's
+            header frame, e.g. ``velodyne``); predictions are drawn in it.
     """
 
     name: str
@@ -95,6 +97,7 @@ class Scene:
     sweeps: list[Sweep]
     labels: list[BoxLabels | None] | None = None
     metadata: dict[str, Any] = field(default_factory=dict)
+    frame_id: str = "lidar"
 
     def __len__(self) -> int:
         return len(self.sweeps)

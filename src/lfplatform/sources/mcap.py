@@ -55,7 +55,7 @@ class McapSource:
             self.topics = McapTopics(**dict(topics or {}))
         except TypeError as exc:
             raise SourceConfigError(
-                f"mcap source: bad topics {dict(topics or {})} ({exc}); keys are lidar, poses, annotations, markers"
+                f"mcap source: bad topics {dict(topics or {})} ({exc}); keys are lidar, poses, annotations, markers, static_poses"
             ) from None
         self.sensor = sensor
         self.require_labels = bool(require_labels)

@@ -461,16 +461,24 @@ def predict(cfg, trainer, module, datamodule, checkpoint: dict[str, Any] | None,
     builder = datamodule.predict_builder()
     from lfplatform.training.console import ItemProgress
 
-    frames, timestamps = [], {}
+    frames, timestamps, coordinate_frames = [], {}, set()
     with torch.no_grad(), ItemProgress() as progress:
         for count, scene in enumerate(datamodule.predict_scenes(), start=1):
+            coordinate_frames.add(scene.frame_id)
             for frame in predict_sequence(network, scene, builder, module.postprocess_cfg):
                 sweep_index = int(frame["frame_id"].rsplit(":", 1)[1])
                 timestamps[frame["frame_id"]] = float(scene.sweeps[sweep_index].timestamp)
                 frames.append(frame)
             progress.update(f"predict {datamodule.predict_split}", count, None, f"scenes, {len(frames)} frames")
+    if len(coordinate_frames) > 1:
+        raise ConfigValueError(
+            f"input={cfg.input}: its point clouds lie in several frames ({', '.join(sorted(coordinate_frames))}); "
+            "predict one log (or one sensor's logs) at a time"
+        )
+    # the markers are drawn in the input clouds' frame, at their stamps, so Foxglove places them over the input
     count = write_prediction_log(
-        output, frames, class_names=module.classes, time_step=module.future_interval, frame_timestamps=timestamps
+        output, frames, class_names=module.classes, time_step=module.future_interval, frame_timestamps=timestamps,
+        frame_id=coordinate_frames.pop() if coordinate_frames else "lidar",
     )
     print(f"wrote {count} frames of predictions to {output.resolve()}", flush=True)
 
