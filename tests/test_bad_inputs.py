@@ -181,7 +181,9 @@ CONFIG_CASES = [
     ("data generate: no out", ["data", "generate"], ["out=DIR"]),
     ("data generate: not simulated", ["data", "generate", "data=mcap", "out=gen"], ["not simulated"]),
     ("data generate: bad option", ["data", "generate", "data.source.num_scenes.val=0", "out=gen"], ["num_scenes"]),
-    ("data generate: no subcommand", ["data", "make"], ["lfplatform data generate"]),
+    ("data generate: no subcommand", ["data", "make"], ["lfplatform data generate", "lfplatform data export"]),
+    ("data export: no out", ["data", "export"], ["lfplatform data export: error", "out=DIR"]),
+    ("data export: not a split", ["data", "export", "input=valid", "out=logs"], ["input=valid", "train, val, test"]),
     ("unknown command", ["train"], ["unknown command 'train'", "fit"]),
     ("plugins: unknown subcommand", ["plugins", "remove"], ["lfplatform plugins list"]),
 ]

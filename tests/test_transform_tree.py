@@ -191,3 +191,4 @@ def test_predict_on_a_bag_draws_in_the_cloud_frame_at_its_stamps(tmp_path, datas
     num_sweeps = 5  # data=sim_small: the first frame with a full history is the fifth sweep
     assert [m["timestamp_ns"] for m in messages] == STAMPS[num_sweeps - 1:]
     assert {m["frame_id"] for m in messages} == {"velodyne"}
+

@@ -1,4 +1,4 @@
-"""The ``lfplatform`` command: ``fit | validate | test | predict`` and ``data generate`` (Hydra apps),
+"""The ``lfplatform`` command: ``fit | validate | test | predict``, ``data generate`` and ``data export`` (Hydra apps),
 ``plugins list``, ``bench``, ``ablate`` and ``export``.
 
 The subcommand is kept in the environment variable ``LFPLATFORM_COMMAND`` and removed from ``sys.argv``
@@ -41,6 +41,8 @@ commands:
   test           evaluate a checkpoint on the test split (ckpt_path=...)
   predict        run a checkpoint over a split and write its detections and forecasts
   data generate  write a dataset: lfplatform data generate data=<preset> out=DIR
+  data export    write a split of any source (nuScenes included) as MCAP logs, one per scene, to open in
+                 Foxglove next to the predictions: lfplatform data export data=<preset> input=val out=DIR
   plugins list   list the registered fusion, curriculum, head and source parts and where they come from
   ablate         the reproduction study: train and test the paper's ablation rows on data=simbench over
                  seeds (resumable, --background) and write the tables (`lfplatform ablate --help`)
@@ -244,7 +246,6 @@ def main(argv: list[str] | None = None) -> None:
         if os.environ.get(VERBOSE_ENV) == "1":
             traceback.print_exc()
         command = os.environ.get(COMMAND_ENV, "")
-        command = "data generate" if command == "data" else command
         prefix = f"lfplatform {command}" if command else "lfplatform"
         print(f"{prefix}: error: {message}", file=sys.stderr, flush=True)
         sys.exit(USER_ERROR_EXIT_CODE)
@@ -282,14 +283,15 @@ def _main(args: list[str]) -> None:
 
         sys.exit(bench_main(args))
     if command == "data":
-        if args[:1] != ["generate"]:
-            print("lfplatform data: error: use `lfplatform data generate data=<preset> out=DIR`", file=sys.stderr)
+        if args[:1] not in (["generate"], ["export"]):
+            print("lfplatform data: error: use `lfplatform data generate data=<preset> out=DIR` or "
+                  "`lfplatform data export data=<preset> input=SPLIT out=DIR`", file=sys.stderr)
             sys.exit(2)
-        args.pop(0)
-        command = "data generate"
+        command = f"data {args.pop(0)}"
+        os.environ[COMMAND_ENV] = command  # the error prefix names the subcommand
 
-    # `data generate` uses only the data group: its choices are checked, no network groups filled in.
-    overrides, filled = normalise_overrides(args, fill=command != "data generate")
+    # `data generate` and `data export` use only the data group: its choices are checked, no network groups filled in.
+    overrides, filled = normalise_overrides(args, fill=not command.startswith("data "))
     check_run_name(overrides)
     if filled and "--help" not in overrides and "--cfg" not in " ".join(overrides):
         os.environ["LFPLATFORM_FILLED_DEFAULTS"] = " ".join(filled)
