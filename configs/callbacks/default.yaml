@@ -14,5 +14,5 @@ learning_rate:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step
 model_summary:
-  _target_: lightning.pytorch.callbacks.RichModelSummary
+  _target_: lfplatform.training.console.ModelSummaryTable   # Rich's summary without the FLOPs column
   max_depth: 2

@@ -22,3 +22,12 @@ def configs_dir() -> str:
     import lfplatform.configs
 
     return str(Path(lfplatform.configs.__file__).resolve().parent)
+
+
+def __getattr__(name: str):
+    # `lfplatform.load_model` without importing torch when only the CLI (or the version) is wanted
+    if name in ("load_model", "LoadedModel"):
+        from lfplatform.inference import loaded_model
+
+        return getattr(loaded_model, name)
+    raise AttributeError(f"module 'lfplatform' has no attribute {name!r}")

@@ -1,5 +1,5 @@
-"""The ``lfplatform`` command: ``fit | validate | test | predict`` and ``data generate`` (Hydra apps),
-``plugins list``, ``bench`` and ``ablate``.
+"""The ``lfplatform`` command: ``fit | validate | test | predict``, ``data generate`` and ``data export`` (Hydra apps),
+``plugins list``, ``bench``, ``ablate`` and ``export``.
 
 The subcommand is kept in the environment variable ``LFPLATFORM_COMMAND`` and removed from ``sys.argv``
 before Hydra parses it: Lightning's DDP launcher re-executes ``sys.argv`` for ranks > 0, and those
@@ -28,7 +28,7 @@ from lfplatform.errors import USER_ERROR_EXIT_CODE, UserError, one_line
 COMMAND_ENV = "LFPLATFORM_COMMAND"
 VERBOSE_ENV = "LFPLATFORM_VERBOSE"
 HYDRA_COMMANDS = ("fit", "validate", "test", "predict", "data")
-COMMANDS = HYDRA_COMMANDS + ("plugins", "bench", "ablate")
+COMMANDS = HYDRA_COMMANDS + ("plugins", "bench", "ablate", "export")
 USAGE = """\
 usage: lfplatform COMMAND [hydra overrides ...] [--verbose]
 
@@ -38,9 +38,13 @@ commands:
   test           evaluate a checkpoint on the test split (ckpt_path=...)
   predict        run a checkpoint over a split and write its detections and forecasts
   data generate  write a dataset: lfplatform data generate data=<preset> out=DIR
+  data export    write a split of any source (nuScenes included) as MCAP logs, one per scene, to open in
+                 Foxglove next to the predictions: lfplatform data export data=<preset> input=val out=DIR
   plugins list   list the registered fusion, curriculum, head and source parts and where they come from
   ablate         the reproduction study: train and test the paper's ablation rows on data=simbench over
                  seeds (resumable, --background) and write the tables (`lfplatform ablate --help`)
+  export         write a checkpoint's network as ONNX or a torch.export program, checked against eager
+                 (`lfplatform export --help`)
   bench          measure latency per stage, streaming vs full, throughput, FLOP/s, RV vs BEV range scaling
                  (`lfplatform bench --help` for its options)
 
@@ -145,6 +149,9 @@ def _run_hydra(command: str) -> None:
     @hydra.main(config_path=configs_dir(), config_name="lfplatform", version_base="1.3")
     def app(cfg: DictConfig) -> None:
         from lfplatform.training import commands
+        from lfplatform.training.console import configure_console_logging
+
+        configure_console_logging()  # each log line once (Hydra's handler), no tips
 
         try:
             commands.run(command, cfg)
@@ -240,7 +247,6 @@ def main(argv: list[str] | None = None) -> None:
         if os.environ.get(VERBOSE_ENV) == "1":
             traceback.print_exc()
         command = os.environ.get(COMMAND_ENV, "")
-        command = "data generate" if command == "data" else command
         prefix = f"lfplatform {command}" if command else "lfplatform"
         print(f"{prefix}: error: {message}", file=sys.stderr, flush=True)
         sys.exit(USER_ERROR_EXIT_CODE)
@@ -269,16 +275,21 @@ def _main(args: list[str]) -> None:
         from lfplatform.study.command import main as ablate_main
 
         sys.exit(ablate_main(args))
+    if command == "export":
+        from lfplatform.export.command import main as export_main
+
+        sys.exit(export_main(args))
     if command == "bench":
         from lfplatform.bench.run import main as bench_main
 
         sys.exit(bench_main(args))
     if command == "data":
-        if args[:1] != ["generate"]:
-            print("lfplatform data: error: use `lfplatform data generate data=<preset> out=DIR`", file=sys.stderr)
+        if args[:1] not in (["generate"], ["export"]):
+            print("lfplatform data: error: use `lfplatform data generate data=<preset> out=DIR` or "
+                  "`lfplatform data export data=<preset> input=SPLIT out=DIR`", file=sys.stderr)
             sys.exit(2)
-        args.pop(0)
-        command = "data generate"
+        command = f"data {args.pop(0)}"
+        os.environ[COMMAND_ENV] = command  # the error prefix names the subcommand
 
     overrides = hydra_overrides(args)
     check_run_name(overrides)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import json
 import logging
 import os
@@ -182,41 +183,15 @@ def build_datamodule(cfg: DictConfig):
 
 
 def build_module(cfg: DictConfig, datamodule) -> "LaserFlowModule":
-    from lfplatform.losses import LaserFlowLoss
-    from lfplatform.model.network import build_network
-    from lfplatform.model.runtime import RuntimeConfig, configure_network
-    from lfplatform.registry import CURRICULUM
-    from lfplatform.training.module import LaserFlowModule
+    """The module of the composed config for the data module's input layout (see
+    :func:`lfplatform.training.restore.module_from_config`); the loader workers get ``trainer.runtime.loader_nice``."""
+    from lfplatform.model.runtime import RuntimeConfig
+    from lfplatform.training.restore import module_from_config
 
-    fusion_cfg, head_cfg = _container(cfg.fusion), _container(cfg.head)
-    curriculum_cfg = dict(_container(cfg.curriculum))
-    model_cfg = _container(cfg.model)
-    network = build_network(
-        fusion_cfg,
-        model_cfg["backbone"],
-        head_cfg,
-        in_channels=datamodule.in_channels,
-        num_sweeps=datamodule.num_sweeps,
-        num_time_steps=datamodule.time_steps,
-        sensor=datamodule.sensor,
-    )
-    runtime = RuntimeConfig.from_config(_container(cfg.trainer).get("runtime"))  # speed only: format, threads
-    configure_network(network, runtime)
+    config = OmegaConf.to_container(cfg, resolve=True)
+    runtime = RuntimeConfig.from_config(config["trainer"].get("runtime"))  # speed only: format, threads
     datamodule.loader_worker_nice = runtime.loader_nice
-    curriculum = CURRICULUM.get(curriculum_cfg.pop("name"))(num_time_steps=datamodule.time_steps, **curriculum_cfg)
-    loss = LaserFlowLoss(**model_cfg["loss"])
-    return LaserFlowModule(
-        network,
-        curriculum,
-        loss,
-        network.head.classes,
-        future_interval=datamodule.future_interval,
-        optimizer=model_cfg["optimizer"],
-        scheduler=model_cfg["scheduler"],
-        postprocess=model_cfg["postprocess"],
-        evaluation=_container(cfg.evaluation),
-        config=OmegaConf.to_container(cfg, resolve=True),
-    )
+    return module_from_config(config, datamodule)
 
 
 def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
@@ -242,6 +217,10 @@ def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
         raise ConfigValueError(f"logger._target_={options['_target_']}: {one_line_reason(err)}") from err
     options["save_dir"] = str(run_dir)
     if issubclass(target, WandbLogger):
+        if importlib.util.find_spec("wandb") is None:
+            log.info("logger=wandb: wandb is not installed (pip install 'lfplatform[wandb]'); logging to csv only "
+                     "(logger=tensorboard for a dashboard without it)")
+            return loggers
         if options.get("name") is None:
             options["name"] = run_dir.name
         if options.get("mode", "auto") == "auto":
@@ -249,9 +228,13 @@ def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
         if options["mode"] == "disabled":
             return loggers
     try:
-        loggers.append(instantiate(options))
+        logger = instantiate(options)
     except InstantiationException as err:
         raise ConfigValueError(f"logger ({options['_target_']}): {one_line_reason(err)}") from err
+    if isinstance(logger, WandbLogger):
+        # Lightning always passes wandb's removed `anonymous` setting (None), which wandb warns about at init
+        logger._wandb_init.pop("anonymous", None)
+    loggers.append(logger)
     return loggers
 
 
@@ -297,14 +280,15 @@ _TRAINER_COUNTS = {"max_steps", "min_steps", "max_epochs", "min_epochs", "log_ev
 
 
 def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
-    from lightning.pytorch.callbacks import RichProgressBar
 
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
     from lfplatform.curriculum.callback import AlphaAnnealing
     from lfplatform.training.checkpointing import LastCheckpoint, TrainingCounters
+    from lfplatform.training.console import progress_callback
 
-    callbacks: list = [RichProgressBar(leave=True)]
+    # a terminal gets Rich's bar, other output (SLURM, nohup) a line every log_every_n_steps steps
+    callbacks: list = [progress_callback(int(cfg.trainer.get("log_every_n_steps") or 50))]
     if command == "fit":
         every = cfg.get("checkpoint_every_n_steps")
         if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 0):
@@ -424,10 +408,12 @@ def _task_overrides() -> list[str]:
 
 
 def run(command: str, cfg: DictConfig) -> None:
-    if command != "data generate":
+    if not command.startswith("data "):
         check_added_keys(_task_overrides())
     if command == "data generate":
         return generate_data(cfg)
+    if command == "data export":
+        return export_data(cfg)
     log.info("network: %s", " ".join(f"{group}={cfg[group].name}" for group in NETWORK_GROUPS))
     from lfplatform.decode.zero_motion import FORECASTS
     from lfplatform.training.checkpointing import save_last_checkpoint
@@ -500,15 +486,26 @@ def predict(cfg, trainer, module, datamodule, checkpoint: dict[str, Any] | None,
     network = module.network.to("cuda" if use_cuda else "cpu").eval()
     datamodule.predict_split = str(cfg.input)
     builder = datamodule.predict_builder()
-    frames, timestamps = [], {}
-    with torch.no_grad():
-        for scene in datamodule.predict_scenes():
+    from lfplatform.training.console import ItemProgress
+
+    frames, timestamps, coordinate_frames = [], {}, set()
+    with torch.no_grad(), ItemProgress() as progress:
+        for count, scene in enumerate(datamodule.predict_scenes(), start=1):
+            coordinate_frames.add(scene.frame_id)
             for frame in predict_sequence(network, scene, builder, module.postprocess_cfg):
                 sweep_index = int(frame["frame_id"].rsplit(":", 1)[1])
                 timestamps[frame["frame_id"]] = float(scene.sweeps[sweep_index].timestamp)
                 frames.append(frame)
+            progress.update(f"predict {datamodule.predict_split}", count, None, f"scenes, {len(frames)} frames")
+    if len(coordinate_frames) > 1:
+        raise ConfigValueError(
+            f"input={cfg.input}: its point clouds lie in several frames ({', '.join(sorted(coordinate_frames))}); "
+            "predict one log (or one sensor's logs) at a time"
+        )
+    # the markers are drawn in the input clouds' frame, at their stamps, so Foxglove places them over the input
     count = write_prediction_log(
-        output, frames, class_names=module.classes, time_step=module.future_interval, frame_timestamps=timestamps
+        output, frames, class_names=module.classes, time_step=module.future_interval, frame_timestamps=timestamps,
+        frame_id=coordinate_frames.pop() if coordinate_frames else "lidar",
     )
     print(f"wrote {count} frames of predictions to {output.resolve()}", flush=True)
 
@@ -524,10 +521,48 @@ def generate_data(cfg: DictConfig) -> None:
         raise ConfigValueError(
             f"data generate writes simulated datasets; data={data_cfg['source']['name']} is not simulated"
         )
+    from lfplatform.training.console import ItemProgress
+
     options = {k: v for k, v in data_cfg["source"].items() if k != "name"}
     stats: dict[str, int] = {}
-    path = generate_dataset(options, resolve_sensor(data_cfg["sensor"]), Path(cfg.out), stats=stats)
+    with ItemProgress() as progress:
+        path = generate_dataset(options, resolve_sensor(data_cfg["sensor"]), Path(cfg.out), stats=stats,
+                                progress=lambda split, done, total: progress.update(f"simulating {split}", done, total,
+                                                                                    "scenes"))
     if stats["simulated"] == 0:
         print(f"dataset already complete at {Path(path).resolve()} ({stats['scenes']} scenes); nothing simulated")
     else:
         print(f"dataset written to {Path(path).resolve()} ({stats['simulated']} of {stats['scenes']} scenes simulated)")
+
+
+def export_data(cfg: DictConfig) -> None:
+    """``lfplatform data export``: every scene of split ``input`` of the data config's source as an MCAP log
+    ``out/<scene name>.mcap`` (:func:`lfplatform.data.mcap.write_scene`: point clouds, poses, boxes and markers
+    where every sweep is labelled), the input log to open in Foxglove next to ``lfplatform predict``'s output."""
+    import dataclasses
+
+    from lfplatform.data.datamodule import SPLITS
+    from lfplatform.data.mcap import write_scene
+    from lfplatform.training.console import ItemProgress
+
+    if not cfg.out:
+        raise ConfigValueError("data export needs an output folder: out=DIR")
+    split = str(cfg.input)
+    if split not in SPLITS:
+        raise ConfigValueError(f"data export input={split}: name a split of the source ({', '.join(SPLITS)})")
+    source = build_datamodule(cfg).source
+    out = Path(str(cfg.out)).expanduser()
+    out.mkdir(parents=True, exist_ok=True)
+    scene_ids = source.scenes(split)
+    with ItemProgress() as progress:
+        for done, scene_id in enumerate(scene_ids, start=1):
+            scene = source.load(scene_id)
+            if scene.labels is not None and any(labels is None for labels in scene.labels):
+                # the log format labels every sweep or none (nuScenes labels its 2 Hz keyframes only)
+                log.info("scene %s: %d of %d sweeps are labelled; exported without boxes", scene.name,
+                         sum(labels is not None for labels in scene.labels), len(scene.labels))
+                scene = dataclasses.replace(scene, labels=None)
+            write_scene(scene, out / f"{scene.name.replace(os.sep, '_')}.mcap")
+            progress.update(f"exporting {split}", done, len(scene_ids), "scenes")
+    print(f"wrote {len(scene_ids)} scenes of {split} to {out.resolve()} (open them in Foxglove; "
+          "`lfplatform predict input=FILE` writes predictions to show over one)", flush=True)
