@@ -18,6 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from lfplatform.geometry.rotations import pose_matrices, slerp
+
 ErrorFactory = Callable[[str], Exception]
 
 
@@ -38,46 +40,6 @@ class ChainPoses:
     span_ns: tuple[int, int] | None
 
 
-def quaternion_to_rotation(quaternion: np.ndarray) -> np.ndarray:
-    """(K, 4) quaternions x, y, z, w (normalised here) -> (K, 3, 3) rotation matrices."""
-    q = quaternion / np.linalg.norm(quaternion, axis=1, keepdims=True)
-    x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], 1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], 1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], 1),
-        ],
-        1,
-    )
-
-
-def slerp(q0: np.ndarray, q1: np.ndarray, fraction: np.ndarray) -> np.ndarray:
-    """(K, 4), (K, 4), (K,) -> (K, 4) unit quaternions on the short arc from q0 to q1."""
-    q0 = q0 / np.linalg.norm(q0, axis=1, keepdims=True)
-    q1 = q1 / np.linalg.norm(q1, axis=1, keepdims=True)
-    dot = np.sum(q0 * q1, axis=1)
-    q1 = np.where(dot[:, None] < 0, -q1, q1)
-    dot = np.abs(dot)
-    theta = np.arccos(np.clip(dot, -1.0, 1.0))
-    sin_theta = np.sin(theta)
-    nearly_equal = sin_theta < 1e-9
-    safe_sin = np.where(nearly_equal, 1.0, sin_theta)
-    w0 = np.where(nearly_equal, 1.0 - fraction, np.sin((1.0 - fraction) * theta) / safe_sin)
-    w1 = np.where(nearly_equal, fraction, np.sin(fraction * theta) / safe_sin)
-    q = w0[:, None] * q0 + w1[:, None] * q1
-    return q / np.linalg.norm(q, axis=1, keepdims=True)
-
-
-def poses_to_matrices(translation: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
-    """(K, 3), (K, 4) -> (K, 4, 4) float64 SE(3)."""
-    matrices = np.zeros((len(translation), 4, 4), dtype=np.float64)
-    matrices[:, :3, :3] = quaternion_to_rotation(quaternion)
-    matrices[:, :3, 3] = translation
-    matrices[:, 3, 3] = 1.0
-    return matrices
-
-
 def interpolate(transforms: Sequence[Any], stamps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One link at each stamp: exact match or interpolation. (S,) int64 ns -> ((S, 4, 4), (S,) bool found)."""
     times = np.array([t.stamp_ns for t in transforms], dtype=np.int64)
@@ -91,13 +53,13 @@ def interpolate(transforms: Sequence[Any], stamps: np.ndarray) -> tuple[np.ndarr
     inside = ~exact & (upper > 0) & (upper < len(times))
     if exact.any():
         index = upper[exact]
-        matrices[exact] = poses_to_matrices(translations[index], quaternions[index])
+        matrices[exact] = pose_matrices(translations[index], quaternions[index])
     if inside.any():
         hi = upper[inside]
         lo = hi - 1
         fraction = (stamps[inside] - times[lo]).astype(np.float64) / (times[hi] - times[lo]).astype(np.float64)
         translation = translations[lo] + fraction[:, None] * (translations[hi] - translations[lo])
-        matrices[inside] = poses_to_matrices(translation, slerp(quaternions[lo], quaternions[hi], fraction))
+        matrices[inside] = pose_matrices(translation, slerp(quaternions[lo], quaternions[hi], fraction))
     return matrices, exact | inside
 
 
@@ -154,7 +116,7 @@ def chain_poses(error: ErrorFactory, dynamic: Sequence[Any], static: Sequence[An
         transforms = _checked_link(error, child, transforms, is_static)
         if is_static:
             t = transforms[0]
-            link = np.broadcast_to(poses_to_matrices(np.array([t.translation], float), np.array([t.rotation], float)),
+            link = np.broadcast_to(pose_matrices(np.array([t.translation], float), np.array([t.rotation], float)),
                                    poses.shape)
         else:
             link, covered = interpolate(transforms, stamps)

@@ -32,11 +32,13 @@ are required (any numeric type, cast to float32); ``intensity`` (zeros when abse
 ``metadata["missing_fields"]``); ``ring`` (integer types); ``t`` or ``time`` (float types are seconds,
 integer types nanoseconds, after the sweep start; zeros when absent); ``track`` (labelled logs only);
 every other field becomes a float32 ``Sweep.fields`` entry (``name_i`` for a field of count > 1).
-Poses come from ``foxglove.FrameTransform``/``FrameTransforms``, ``tf2_msgs/msg/TFMessage`` or
-``geometry_msgs/msg/TransformStamped``: the transforms whose child frame is the cloud's frame, looked up at
-each sweep stamp (exact match, else translation lerp + rotation slerp between the neighbouring poses).
-When the point-cloud or pose topic has its default name and is absent, the only topic with a matching schema
-is used instead (a name set to something else must exist).
+Poses come from ``foxglove.FrameTransform``/``FrameTransforms``, ``tf2_msgs/msg/TFMessage``,
+``geometry_msgs/msg/TransformStamped`` or ``nav_msgs/msg/Odometry`` on the pose topic, with the latched
+transforms of ``/tf_static`` when present: the chain from the root of the cloud frame's transform tree down to
+it, static links constant and dynamic ones looked up at each sweep stamp (exact match, else translation lerp
++ rotation slerp between the neighbouring poses; :mod:`lfplatform.data.transform_tree`). ``Scene.frame_id`` is
+the cloud's frame. When the point-cloud or pose topic has its default name and is absent, the only topic with
+a matching schema (other than the static one) is used instead (a name set to something else must exist).
 The sensor comes from the ``lfplatform.sensor`` record, else the ``sensor`` argument. ``Scene.metadata`` is
 the stored generator metadata (JSON: tuples come back as lists) plus ``skipped_sweeps``,
 ``dropped_invalid_points`` and ``missing_fields`` where they apply; the name is the stored one, else the

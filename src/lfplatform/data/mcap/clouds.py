@@ -1,6 +1,7 @@
 """Decoding the point-cloud and transform messages of an MCAP log: ``foxglove.PointCloud`` and ROS 2
 ``sensor_msgs/msg/PointCloud2`` through their own field tables into numpy structured arrays, and
-``foxglove.FrameTransform(s)``, ``tf2_msgs/msg/TFMessage``, ``geometry_msgs/msg/TransformStamped``."""
+``foxglove.FrameTransform(s)``, ``tf2_msgs/msg/TFMessage``, ``geometry_msgs/msg/TransformStamped`` and
+``nav_msgs/msg/Odometry``."""
 
 from __future__ import annotations
 
@@ -157,11 +158,19 @@ def decode_ros_cloud(ctx: ReadContext, topic: str, message: Any, log_time: int) 
 
 
 def decode_transforms(schema_name: str, message: Any, log_time: int) -> list[Transform]:
-    """Transforms of one foxglove.FrameTransform(s), tf2_msgs/TFMessage or geometry_msgs/TransformStamped."""
+    """Transforms of one foxglove.FrameTransform(s), tf2_msgs/TFMessage, geometry_msgs/TransformStamped or
+    nav_msgs/Odometry (its pose: header frame -> child frame)."""
     batched = schema_name in ("foxglove.FrameTransforms", "tf2_msgs/msg/TFMessage")
     items = list(message.transforms) if batched else [message]
     transforms = []
     for item in items:
+        if schema_name == "nav_msgs/msg/Odometry":
+            position, rotation = item.pose.pose.position, item.pose.pose.orientation
+            transforms.append(Transform(
+                stamp_ns(item.header.stamp, log_time), item.header.frame_id, item.child_frame_id,
+                (position.x, position.y, position.z), (rotation.x, rotation.y, rotation.z, rotation.w),
+            ))
+            continue
         if hasattr(item, "parent_frame_id"):  # foxglove
             translation, rotation = item.translation, item.rotation
             stamp = stamp_ns(item.timestamp, log_time)

@@ -63,6 +63,7 @@ POSE_SCHEMAS = {
     "foxglove.FrameTransforms": "protobuf",
     "tf2_msgs/msg/TFMessage": "cdr",
     "geometry_msgs/msg/TransformStamped": "cdr",
+    "nav_msgs/msg/Odometry": "cdr",
 }
 RESERVED_FIELDS = ("x", "y", "z", "intensity", "ring", "t", "time", "track")
 TIME_FIELDS = ("t", "time")
@@ -91,12 +92,13 @@ class McapFormatError(UserError, ValueError):
 
 @dataclass(frozen=True)
 class McapTopics:
-    """Topic names of the four streams of a log."""
+    """Topic names of the streams of a log."""
 
     lidar: str = "/lidar"
-    poses: str = "/tf"
+    poses: str = "/tf"  # transforms, or nav_msgs/Odometry
     annotations: str = "/annotations"
     markers: str = "/markers"
+    static_poses: str = "/tf_static"  # latched transforms, read when the log has the topic
 
 
 def metadata_checksum(sensor_record: dict[str, str], generator_record: dict[str, str],

@@ -42,7 +42,7 @@ from lfplatform.data.mcap.format import (
 )
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.structures import CLASS_NAMES, BoxLabels, Scene, Sweep
-from lfplatform.geometry.rotations import pose_matrices, slerp
+from lfplatform.data.transform_tree import chain_poses
 
 _FOOTER_BYTES = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, summary_crc
 _FOOTER_OPCODE = 0x02
@@ -129,10 +129,13 @@ class _Log:
 
 
 def _resolve_topic(ctx: ReadContext, table: dict[str, tuple[str, str]], wanted: str, accepted: dict[str, str],
-                   role: str, field_name: str, *, explicit: bool) -> str:
-    """The topic to read for ``role``: ``wanted`` or, when not explicit, the only topic of an accepted schema."""
+                   role: str, field_name: str, *, explicit: bool, exclude: tuple[str, ...] = ()) -> str:
+    """The topic to read for ``role``: ``wanted`` or, when not explicit, the only topic of an accepted schema
+    (other than ``exclude``)."""
     if wanted not in table and not explicit:
-        candidates = sorted(topic for topic, (schema, _) in table.items() if schema in accepted)
+        candidates = sorted(
+            topic for topic, (schema, _) in table.items() if schema in accepted and topic not in exclude
+        )
         if len(candidates) == 1:
             wanted = candidates[0]
     if wanted not in table:
@@ -290,56 +293,6 @@ def _parse_annotation(ctx: ReadContext, topic: str, payload: bytes, log_time: in
     return stamp, arrays
 
 
-def _lookup_poses(transforms: list[Transform], stamps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pose of each stamp: exact match or interpolation. (S,) int64 ns -> ((S, 4, 4) float64, (S,) bool found)."""
-    times = np.array([t.stamp_ns for t in transforms], dtype=np.int64)
-    translations = np.array([t.translation for t in transforms], dtype=np.float64)
-    quaternions = np.array([t.rotation for t in transforms], dtype=np.float64)
-    order = np.argsort(times, kind="stable")
-    times, translations, quaternions = times[order], translations[order], quaternions[order]
-    matrices = np.zeros((len(stamps), 4, 4), dtype=np.float64)
-    upper = np.searchsorted(times, stamps, side="left")
-    exact = (upper < len(times)) & (times[np.minimum(upper, len(times) - 1)] == stamps)
-    inside = ~exact & (upper > 0) & (upper < len(times))
-    if exact.any():
-        index = upper[exact]
-        matrices[exact] = pose_matrices(translations[index], quaternions[index])
-    if inside.any():
-        hi = upper[inside]
-        lo = hi - 1
-        fraction = (stamps[inside] - times[lo]).astype(np.float64) / (times[hi] - times[lo]).astype(np.float64)
-        translation = translations[lo] + fraction[:, None] * (translations[hi] - translations[lo])
-        quaternion = slerp(quaternions[lo], quaternions[hi], fraction)
-        matrices[inside] = pose_matrices(translation, quaternion)
-    return matrices, exact | inside
-
-
-def _select_transforms(ctx: ReadContext, topic: str, transforms: list[Transform], child: str) -> list[Transform]:
-    if not transforms:
-        raise ctx.error(topic, "pose topic has no transforms; the log needs sensor poses")
-    selected = [t for t in transforms if t.child == child]
-    if not selected:
-        children = ", ".join(sorted({t.child for t in transforms}))
-        raise ctx.error(
-            topic,
-            f"no transform with child frame '{child}' (the point cloud frame); child frames present: {children}",
-        )
-    parents = sorted({t.parent for t in selected})
-    if len(parents) > 1:
-        raise ctx.error(topic, f"frame '{child}' has several parents ({', '.join(parents)}); poses are ambiguous")
-    quaternions = np.array([t.rotation for t in selected], dtype=np.float64)
-    if not (np.isfinite(quaternions).all() and (np.linalg.norm(quaternions, axis=1) > 1e-9).all()):
-        raise ctx.error(topic, f"a transform of frame '{child}' has a zero or non-finite rotation quaternion")
-    by_stamp: dict[int, Transform] = {}
-    for transform in selected:
-        previous = by_stamp.setdefault(transform.stamp_ns, transform)
-        if (previous.translation, previous.rotation) != (transform.translation, transform.rotation):
-            raise ctx.error(
-                topic, f"two different transforms of frame '{child}' at {transform.stamp_ns} ns; remove the duplicate"
-            )
-    return list(by_stamp.values())
-
-
 def read_scene(path: str | os.PathLike, *, topics: McapTopics | None = None, sensor: SensorSpec | None = None,
                require_labels: bool = False) -> Scene:
     """Read one MCAP log as a Scene (see the module docstring for formats, field mapping and errors).
@@ -347,7 +300,8 @@ def read_scene(path: str | os.PathLike, *, topics: McapTopics | None = None, sen
     Args:
         path: an .mcap file.
         topics: topic names (None: :class:`McapTopics` defaults). A lidar/poses topic left at its default name
-            falls back to the only topic with a point-cloud / transform schema when that name is absent.
+            falls back to the only topic with a point-cloud / pose schema (other than ``static_poses``) when
+            that name is absent; ``static_poses`` is read when the log has it.
         sensor: the SensorSpec when the file has no ``lfplatform.sensor`` metadata (the metadata wins).
         require_labels: raise unless the log has annotations.
 
@@ -378,7 +332,12 @@ def read_scene(path: str | os.PathLike, *, topics: McapTopics | None = None, sen
         lidar_topic = _resolve_topic(ctx, table, topics.lidar, POINT_CLOUD_SCHEMAS, "point-cloud", "lidar",
                                      explicit=topics.lidar != defaults.lidar)
         pose_topic = _resolve_topic(ctx, table, topics.poses, POSE_SCHEMAS, "pose", "poses",
-                                    explicit=topics.poses != defaults.poses)
+                                    explicit=topics.poses != defaults.poses, exclude=(topics.static_poses,))
+        static_topic = None
+        if topics.static_poses in table and topics.static_poses != pose_topic:
+            static_schemas = {k: v for k, v in POSE_SCHEMAS.items() if k != "nav_msgs/msg/Odometry"}
+            static_topic = _resolve_topic(ctx, table, topics.static_poses, static_schemas, "static transform",
+                                          "static_poses", explicit=True)
         labelled = topics.annotations in table
         if labelled:
             _resolve_topic(ctx, table, topics.annotations, {ANNOTATION_SCHEMA_NAME: "json"}, "annotation",
@@ -397,11 +356,15 @@ def read_scene(path: str | os.PathLike, *, topics: McapTopics | None = None, sen
             decode_cloud(ctx, lidar_topic, decoded, message.log_time)
             for _, message, decoded in log.messages(lidar_topic, decode=True)
         ]
-        transforms = [
-            transform
-            for schema, message, decoded in log.messages(pose_topic, decode=True)
-            for transform in decode_transforms(schema.name, decoded, message.log_time)
-        ]
+        transforms, static = (
+            [
+                transform
+                for schema, message, decoded in log.messages(topic, decode=True)
+                for transform in decode_transforms(schema.name, decoded, message.log_time)
+            ]
+            if topic is not None else []
+            for topic in (pose_topic, static_topic)
+        )
         annotations: dict[int, dict[str, np.ndarray]] = {}
         if labelled:
             for _, message, _ in log.messages(topics.annotations, decode=False):
@@ -412,13 +375,14 @@ def read_scene(path: str | os.PathLike, *, topics: McapTopics | None = None, sen
                     )
                 annotations[stamp] = arrays
 
-    return _assemble(ctx, path, lidar_topic, pose_topic, topics.annotations, clouds, transforms, annotations,
+    return _assemble(ctx, path, lidar_topic, pose_topic, topics.annotations, clouds, transforms, static, annotations,
                      labelled, sensor, metadata)
 
 
 def _assemble(ctx: ReadContext, path: Path, lidar_topic: str, pose_topic: str, annotation_topic: str,
-              clouds: list[Cloud], transforms: list[Transform], annotations: dict[int, dict[str, np.ndarray]],
-              labelled: bool, sensor: SensorSpec, metadata: dict[str, dict[str, Any]]) -> Scene:
+              clouds: list[Cloud], transforms: list[Transform], static: list[Transform],
+              annotations: dict[int, dict[str, np.ndarray]], labelled: bool, sensor: SensorSpec,
+              metadata: dict[str, dict[str, Any]]) -> Scene:
     if not clouds:
         raise ctx.error(lidar_topic, "point-cloud topic has no messages")
     clouds = sorted(clouds, key=lambda cloud: cloud.log_time_ns)
@@ -434,9 +398,9 @@ def _assemble(ctx: ReadContext, path: Path, lidar_topic: str, pose_topic: str, a
     frames = sorted({cloud.frame_id for cloud in clouds})
     if len(frames) > 1:
         raise ctx.error(lidar_topic, f"point clouds in several frames ({', '.join(frames)}); split the log per sensor")
-    selected = _select_transforms(ctx, pose_topic, transforms, frames[0])
-    poses, has_pose = _lookup_poses(selected, stamps)
-    pose_span = (min(t.stamp_ns for t in selected) / 1e9, max(t.stamp_ns for t in selected) / 1e9)
+    located = chain_poses(lambda message: ctx.error(pose_topic, message), transforms, static, frames[0], stamps)
+    poses, has_pose = located.poses, located.found
+    pose_span = (located.span_ns[0] / 1e9, located.span_ns[1] / 1e9) if located.span_ns else None
 
     sweeps: list[Sweep] = []
     labels: list[BoxLabels] = []
@@ -481,4 +445,4 @@ def _assemble(ctx: ReadContext, path: Path, lidar_topic: str, pose_topic: str, a
         scene_metadata["missing_fields"] = sorted(missing_fields)
     name = metadata.get(SCENE_METADATA, {}).get("name", path.stem)
     return Scene(name=str(name), sensor=sensor, sweeps=sweeps, labels=labels if labelled else None,
-                 metadata=scene_metadata)
+                 metadata=scene_metadata, frame_id=frames[0])
