@@ -1,5 +1,5 @@
 # Your own MCAP logs, one file per scene (foxglove.PointCloud or ROS 2 PointCloud2 + transforms; see
-# lfplatform.data.mcap_io). Set the root: lfplatform fit data=mcap data.source.root=/path/to/logs
+# lfplatform.data.mcap). Set the root: lfplatform fit data=mcap data.source.root=/path/to/logs
 sensor: hdl32e           # used for logs without lfplatform.sensor metadata (the metadata wins)
 num_sweeps: 5
 future_steps: 6

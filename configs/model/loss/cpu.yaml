@@ -5,6 +5,9 @@
 #   shared layers, and the classifier then barely learns in a few thousand steps;
 # - objects with fewer than 20 points get proportionally less regression weight (1 / max(n, 20) per pixel)
 #   instead of counting as much as a dense object: nearly empty objects held 44 % of the regression weight.
+# - mean_gradient: equalised: every forecast step's motion is pushed as hard as the t = 0 box (the KL's mean
+#   gradient is 1/b, and b grows to metres at 3 s while the forecast is poor, so with the plain KL the forecasts
+#   stayed at zero motion through a 900-step run); same loss value, same scale gradients, the t = 0 box untouched.
 # The paper's values: model/loss=paper.
 lambda_reg: 1.0
 gamma: 2.0
@@ -12,4 +15,4 @@ uncertainty: true    # false: the paper's "No Uncertainty" row (mean only, L1 on
 cls_normalizer: foreground
 object_weight: capped
 object_weight_cap: 20
-mean_gradient: kl          # kl | equalised: every step's means pushed as hard as the t = 0 box's (same loss value)
+mean_gradient: equalised   # kl (the paper's) | equalised
