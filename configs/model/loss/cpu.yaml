@@ -1,5 +1,5 @@
 # The CPU recipe's objective (the default; docs/results.md, "Training recipe"): the same terms as the paper with
-# two normalisations changed so that a short CPU budget trains both heads:
+# three changes so that a short CPU budget trains both heads and the forecasts:
 # - the focal loss is divided by the foreground pixel count (RetinaNet) instead of all pixels, and lambda = 1:
 #   at initialisation the paper's weighting gives the classifier 1/300 of the regression's gradient on the
 #   shared layers, and the classifier then barely learns in a few thousand steps;
