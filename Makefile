@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml setup.py plugins/lfplatform-gated-fusion/pyproject.toml
 setup: $(STAMP)
 
 fit: $(STAMP)
-	$(BIN)/lfplatform fit fusion=proposed curriculum=uncertainty
+	$(BIN)/lfplatform fit +fusion=proposed +curriculum=uncertainty
 
 test: $(STAMP)
 	WANDB_MODE=disabled $(BIN)/python -m pytest -q --durations=15
