@@ -42,9 +42,10 @@ def _compose(overrides: list[str]):
         return compose(config_name="lfplatform", overrides=normalised)
 
 
-@pytest.mark.parametrize("name, data_seed, loss", [("simbench", 2027, "foreground"), ("simbench-v1", 2026, "valid"),
-                                                    ("simbench-full", 2026, "valid")])
-def test_shipped_study_rows_compose_into_the_paper_ablations(name, data_seed, loss):
+@pytest.mark.parametrize("name, data_seed, loss, mean_gradient", [
+    ("simbench", 2027, "foreground", "equalised"), ("simbench-v1", 2026, "valid", "kl"),
+    ("simbench-full", 2026, "valid", "kl")])
+def test_shipped_study_rows_compose_into_the_paper_ablations(name, data_seed, loss, mean_gradient):
     study = load_study(name)
     assert {row.label for row in study.rows.values() if row.trained} == PAPER_ROWS
     assert len(study.seeds) >= (3 if name == "simbench" else 2)
@@ -53,6 +54,7 @@ def test_shipped_study_rows_compose_into_the_paper_ablations(name, data_seed, lo
     assert proposed.data.source.name == "simulator" and proposed.data.source.seed == data_seed
     # the current study trains with the CPU recipe, the first one and the paper-size one with the paper's loss
     assert proposed.model.loss.cls_normalizer == loss
+    assert proposed.model.loss.mean_gradient == mean_gradient
     assert (proposed.fusion.name, proposed.curriculum.name, proposed.head.name) == ("proposed", "uncertainty", "vehicle")
     assert proposed.fusion.ego_motion_frame == "local" and proposed.model.loss.uncertainty is True
     assert configs["early_fusion"].fusion.name == "early"

@@ -1,8 +1,12 @@
 # The paper's ablations (Tables III and IV), its multi-class table (Table V) and calibration figure on the CPU
-# benchmark data=simbench (version 2), with the CPU recipe (model/loss=cpu): 8 trained models x 3 seeds.
-# Per-row budget: 900 steps of batch 4, the length of the recipe's first learning-curve run (docs/results.md,
-# "Training recipe"); that run had not plateaued, so revise it from a longer curve before trusting the study.
-# Estimated (not yet measured on a quiet machine): about 20 minutes per row, about 8 hours for 24 rows.
+# benchmark data=simbench (version 2), with the CPU recipe (model/loss=cpu, mean_gradient=equalised): 8 trained
+# models x 3 seeds.
+# Per-row budget: 450 steps of batch 4, read off the proposed model's validation curve (docs/results.md,
+# "Forecasts: the means' gradient"): by step 450 its moving-vehicle L2 at 3 s has separated from zero motion
+# (0.77 x the reference), and 450 steps is what 24 runs fit into about 9 hours of 2 quiet cores (about 2.5 s per
+# step, one validation, the test split: about 23 minutes per run). The curve has not plateaued there (AP and
+# the forecast still improve at step 900), so the study compares the rows early in training; a longer budget
+# needs a faster machine (data=simbench-full is the GPU study).
 #   lfplatform ablate --background            (resumable: rerun the same command to continue)
 name: simbench
 seeds: [0, 1, 2]
@@ -12,8 +16,9 @@ common:
   - data=simbench
   - model=small
   - trainer=cpu
-  - trainer.max_steps=900
-  - trainer.val_check_interval=225     # also the checkpoint interval, so a stopped run resumes
+  - trainer.max_steps=450
+  - trainer.val_check_interval=450
+  - checkpoint_every_n_steps=150       # last.ckpt, so a stopped run resumes
   - trainer.limit_val_batches=1.0
   - logger=tensorboard
   - evaluation.log_images=0
