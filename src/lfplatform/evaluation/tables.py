@@ -1,8 +1,9 @@
-"""The paper-style results table of a run: markdown and JSON files, and the same table on the dashboards.
+"""A run's results: ``results_<stage>.md`` / ``.json`` files, the printed table and the same table on the dashboards.
 
-Metric names are accepted as ``LaserFlowModule.last_metrics`` has them ("AP/vehicle", "vehicle/l2@1.0s",
-"vehicle/recall", "calibration/miscalibration"), as logged (the same with a "val/" or "test/" stage prefix), or
-as :func:`lfplatform.metrics.paper_table` reads them ("AP/vehicle", as logged). AP prints in percent, L2 in centimetres.
+The tables are built by :mod:`lfplatform.metrics.results_table`; this module adds the run's stage, the metrics the
+paper table does not show, the files and the loggers. Metric names are accepted as validation and test compute
+them ("AP/vehicle", "vehicle/l2@1.0s", "vehicle/recall", "calibration/miscalibration") or as logged (the same with
+a "val/" or "test/" stage prefix). AP prints in percent, L2 in centimetres.
 """
 
 from __future__ import annotations
@@ -14,8 +15,17 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from lfplatform.atomic_files import write_text_atomic
-from lfplatform.metrics import paper_table, results_to_json
 from lfplatform.metrics.matching import MetricInputError
+from lfplatform.metrics.results_table import (
+    ResultsTable,
+    is_per_method,
+    markdown_table,
+    measurement,
+    metric_columns,
+    per_method_rows,
+    results_table,
+    results_to_json,
+)
 
 DEFAULT_TIMES: tuple[float, ...] = (0.0, 1.0, 3.0)
 BACKGROUND = "background"
@@ -39,7 +49,7 @@ def _check_stage(stage: str) -> str:
 
 
 def _paper_keys(metrics: Mapping[str, Any], stage: str | None) -> dict[str, Any]:
-    """Metric names as paper_table reads them: stage prefix dropped."""
+    """Metric names as the results table reads them: stage prefix dropped."""
     renamed: dict[str, Any] = {}
     for key, value in metrics.items():
         name = str(key)
@@ -49,31 +59,22 @@ def _paper_keys(metrics: Mapping[str, Any], stage: str | None) -> dict[str, Any]
     return renamed
 
 
-def _is_per_method(metrics: Mapping[str, Any]) -> bool:
-    return bool(metrics) and all(isinstance(value, Mapping) for value in metrics.values())
-
-
-def _table_rows(metrics: Mapping[str, Any], stage: str | None) -> dict[str, Any]:
-    if _is_per_method(metrics):
-        return {str(method): _paper_keys(row, stage) for method, row in metrics.items()}
-    return _paper_keys(metrics, stage)
-
-
 def _paper_table(
     metrics: Mapping[str, Any], classes: Sequence[str], times: Sequence[float], stage: str | None,
     iou_thresholds: Mapping[str, float] | None, method: str,
-) -> str:
+) -> ResultsTable:
+    rows = [(label, _paper_keys(row, stage)) for label, row in per_method_rows(metrics, method)]
     try:
-        return paper_table(_table_rows(metrics, stage), _table_classes(classes), tuple(times), iou_thresholds, method)
+        return results_table(rows, _table_classes(classes), tuple(times), iou_thresholds)
     except MetricInputError as err:
         raise ResultsInputError(str(err)) from None
 
 
 def _other_metrics(metrics: Mapping[str, Any], classes: Sequence[str], times: Sequence[float], stage: str | None) -> list[tuple[str, float]]:
     """The flat metrics the paper table does not show (recall reached, score threshold, calibration, ...)."""
-    if _is_per_method(metrics):
+    if is_per_method(metrics):
         return []
-    shown = {f"AP/{name}" for name in classes} | {f"{name}/l2@{float(t)}s" for name in classes for t in times}
+    shown = {key for _, key, *_ in metric_columns(classes, times)}
     extra = []
     for key, value in sorted(_paper_keys(metrics, stage).items()):
         if key in shown:
@@ -109,11 +110,10 @@ def results_markdown(
     """
     names = _table_classes(classes)
     table = _paper_table(metrics, names, times, stage, iou_thresholds, method)
-    lines = [f"# Results{f' ({stage})' if stage else ''}", "", table.rstrip("\n")]
+    lines = [f"# Results{f' ({stage})' if stage else ''}", "", table.markdown().rstrip("\n")]
     extra = _other_metrics(metrics, names, times, stage)
     if extra:
-        lines += ["", "| Metric | Value |", "|---|---|"]
-        lines += [f"| {key} | {value:.4f} |" if math.isfinite(value) else f"| {key} | - |" for key, value in extra]
+        lines += ["", markdown_table(("Metric", "Value"), ((key, measurement(value).text) for key, value in extra)).rstrip("\n")]
     return "\n".join(lines) + "\n"
 
 
@@ -174,23 +174,6 @@ def read_results(json_path: str | os.PathLike) -> dict[str, Any]:
     return payload
 
 
-def _table_cells(table: str) -> tuple[list[str], list[list[Any]]]:
-    """Header and rows of a markdown table (numbers as floats, "-" as None)."""
-    lines = [line.strip().strip("|") for line in table.strip().splitlines()]
-    header = [cell.strip() for cell in lines[0].split("|")]
-
-    def cell(text: str) -> Any:
-        text = text.strip()
-        if text == "-":
-            return None
-        try:
-            return float(text)
-        except ValueError:
-            return text
-
-    return header, [[cell(text) for text in line.split("|")] for line in lines[2:]]
-
-
 def log_results_table(
     loggers: Sequence[Any],
     stage: str,
@@ -211,7 +194,7 @@ def log_results_table(
     _check_stage(stage)
     names = _table_classes(classes)
     markdown = results_markdown(metrics, names, times, stage=stage, iou_thresholds=iou_thresholds, method=method)
-    header, rows = _table_cells(_paper_table(metrics, names, times, stage, iou_thresholds, method))
+    header, rows = _paper_table(metrics, names, times, stage, iou_thresholds, method).dashboard()
     sent = 0
     for logger in loggers:
         if callable(getattr(logger, "log_table", None)):

@@ -1,5 +1,6 @@
 """A study's finished rows as the paper's tables (mean +- std over seeds), the checks of the paper's orderings,
-calibration plots (PNG) and the same tables on the dashboard.
+calibration plots (PNG) and the same tables on the dashboard. The tables are built by
+:mod:`lfplatform.metrics.results_table`.
 
 The report is written between two marker lines of the target markdown file; text outside them (the
 discussion) is kept when the report is regenerated.
@@ -17,6 +18,7 @@ import numpy as np
 
 from lfplatform.atomic_files import write_text_atomic
 from lfplatform.evaluation.tables import read_results
+from lfplatform.metrics.results_table import MISSING, Cell, markdown_table, mean_and_std, measurement, results_table
 from lfplatform.study.definition import Ordering, Study, Table
 from lfplatform.study.runner import seed_directory, test_finished
 
@@ -42,76 +44,50 @@ def collect(study: Study, root: Path) -> dict[str, list[dict[str, Any]]]:
     return results
 
 
-def summarize(values: Sequence[float]) -> tuple[float, float, int]:
-    """(mean, sample standard deviation (NaN for fewer than 2), count) of the finite values."""
-    finite = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)
-    if finite.size == 0:
-        return math.nan, math.nan, 0
-    std = float(finite.std(ddof=1)) if finite.size > 1 else math.nan
-    return float(finite.mean()), std, int(finite.size)
-
-
 def _values(entries: Sequence[Mapping[str, Any]], metric: str) -> list[float]:
     return [float(entry["metrics"].get(metric, math.nan)) for entry in entries]
 
 
-def format_cell(mean: float, std: float, scale: float, digits: int) -> str:
-    if not math.isfinite(mean):
-        return "-"
-    text = f"{mean * scale:.{digits}f}"
-    return f"{text} ± {std * scale:.{digits}f}" if math.isfinite(std) else text
+def _seed_values(entries: Sequence[Mapping[str, Any]]) -> dict[str, list[float]]:
+    """{metric: its value per seed (NaN where a seed lacks it)} over every metric of the entries."""
+    names = sorted({name for entry in entries for name in entry["metrics"]})
+    return {name: _values(entries, name) for name in names}
 
 
-def _iou_label(name: str) -> str:
-    return "0.7 IoU" if name == "vehicle" else "0.5 IoU"
+def _summary(values: Sequence[float], scale: float, digits: int) -> str:
+    mean, std, _ = mean_and_std(values)
+    return measurement(mean, std, scale, digits).text
 
 
 def table_markdown(table: Table, results: Mapping[str, Sequence[Mapping[str, Any]]], times: Sequence[float]) -> str:
     """One paper-format table: AP (%) and L2 (cm) at each horizon per class, mean ± std over the seeds."""
-    several = len(table.classes) > 1
-    header, rule = ["Experiment"], ["---"]
-    for name in table.classes:
-        prefix = f"{name} " if several else ""
-        header.append(f"{prefix}AP (%) {_iou_label(name)}")
-        header += [f"{prefix}L2 (cm) {t:.1f} s" for t in times]
-        rule += ["---:"] * (1 + len(times))
-    header.append("seeds")
-    rule.append("---:")
-    lines = [f"### {table.title}", "", "| " + " | ".join(header) + " |", "|" + "|".join(rule) + "|"]
-    for key, label in table.rows:
-        entries = results.get(key, [])
-        cells = [label]
-        for name in table.classes:
-            cells.append(format_cell(*summarize(_values(entries, f"AP/{name}"))[:2], 100.0, 1))
-            cells += [format_cell(*summarize(_values(entries, f"{name}/l2@{float(t)}s"))[:2], 100.0, 0) for t in times]
-        cells.append(str(len(entries)))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    iou = {name: 0.7 if name == "vehicle" else 0.5 for name in table.classes}
+    rows = [(label, _seed_values(results.get(key, []))) for key, label in table.rows]
+    built = results_table(rows, table.classes, times, iou, label="Experiment", class_label=str)
+    seeds = [Cell(str(len(results.get(key, [])))) for key, _ in table.rows]
+    return f"### {table.title}\n\n" + built.with_column("seeds", seeds).markdown(numbers_right=True)
 
 
 def details_markdown(study: Study, results: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
     """Per row: the recall at which L2 was measured, calibration error, runtime and size."""
-    lines = [
-        "### Run details (mean ± std over seeds)",
-        "",
-        "| Row | vehicle recall at L2 (%) | miscalibration | fit (min) | test (min) | forward (ms / sample) | parameters |",
-        "|---|---:|---:|---:|---:|---:|---:|",
-    ]
+    header = ("Row", "vehicle recall at L2 (%)", "miscalibration", "fit (min)", "test (min)", "forward (ms / sample)",
+              "parameters")
+    rows = []
     for key, row in study.rows.items():
         entries = results.get(key, [])
         fit = [entry["timing"].get("fit_seconds", math.nan) for entry in entries]
         test = [entry["timing"].get("test_seconds", math.nan) for entry in entries]
-        parameters = summarize(_values(entries, "model/parameters"))[0]
-        lines.append("| " + " | ".join([
+        parameters = mean_and_std(_values(entries, "model/parameters"))[0]
+        rows.append([
             row.label,
-            format_cell(*summarize(_values(entries, "vehicle/recall"))[:2], 100.0, 0),
-            format_cell(*summarize(_values(entries, "calibration/miscalibration"))[:2], 1.0, 3),
-            format_cell(*summarize(fit)[:2], 1 / 60, 1) if row.trained else "-",
-            format_cell(*summarize(test)[:2], 1 / 60, 1),
-            format_cell(*summarize(_values(entries, "runtime/forward_ms_per_sample"))[:2], 1.0, 0),
-            f"{parameters:,.0f}" if math.isfinite(parameters) else "-",
-        ]) + " |")
-    return "\n".join(lines) + "\n"
+            _summary(_values(entries, "vehicle/recall"), 100.0, 0),
+            _summary(_values(entries, "calibration/miscalibration"), 1.0, 3),
+            _summary(fit, 1 / 60, 1) if row.trained else MISSING,
+            _summary(test, 1 / 60, 1),
+            _summary(_values(entries, "runtime/forward_ms_per_sample"), 1.0, 0),
+            f"{parameters:,.0f}" if math.isfinite(parameters) else MISSING,
+        ])
+    return "### Run details (mean ± std over seeds)\n\n" + markdown_table(header, rows, numbers_right=True)
 
 
 def ordering_verdict(ordering: Ordering, results: Mapping[str, Sequence[Mapping[str, Any]]]) -> tuple[str, str]:
@@ -124,7 +100,7 @@ def ordering_verdict(ordering: Ordering, results: Mapping[str, Sequence[Mapping[
     sign = 1.0 if ordering.higher_is_better else -1.0
     margins = np.asarray([sign * (better[s] - worse[s]) for s in seeds])  # > 0: the claim holds on that seed
     scale, unit = (100.0, "pp") if ordering.higher_is_better else (100.0, "cm")
-    mean, std, count = summarize(list(margins))
+    mean, std, count = mean_and_std(list(margins))
     if (margins > 0).all():
         verdict = "holds" if count > 1 else "holds (1 seed)"
     elif (margins <= 0).all():
@@ -132,24 +108,19 @@ def ordering_verdict(ordering: Ordering, results: Mapping[str, Sequence[Mapping[
     else:
         verdict = "mixed across seeds"
     per_seed = ", ".join(f"{m * scale:+.1f}" for m in margins)
-    evidence = f"margin {format_cell(mean, std, scale, 1)} {unit} (per seed: {per_seed})"
+    evidence = f"margin {measurement(mean, std, scale, 1).text} {unit} (per seed: {per_seed})"
     return verdict, evidence
 
 
 def orderings_markdown(study: Study, results: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
-    lines = [
-        "### The paper's orderings, checked",
-        "",
-        "Margin: how much the first row beats the second (positive: as the paper found), paired by seed.",
-        "",
-        "| Claim | Metric | Verdict | Evidence |",
-        "|---|---|---|---|",
-    ]
+    rows = []
     for ordering in study.orderings:
         verdict, evidence = ordering_verdict(ordering, results)
         claim = f"{study.rows[ordering.better].label} beats {study.rows[ordering.worse].label}"
-        lines.append(f"| {claim} | {ordering.metric} | **{verdict}** | {evidence} |")
-    return "\n".join(lines) + "\n"
+        rows.append([claim, ordering.metric, f"**{verdict}**", evidence])
+    return ("### The paper's orderings, checked\n\n"
+            "Margin: how much the first row beats the second (positive: as the paper found), paired by seed.\n\n"
+            + markdown_table(("Claim", "Metric", "Verdict", "Evidence"), rows))
 
 
 def _calibration_png(study: Study, root: Path, key: str, target: Path) -> Path | None:
@@ -174,12 +145,8 @@ def _slug(text: str) -> str:
 
 def mean_rows(table: Table, results: Mapping[str, Sequence[Mapping[str, Any]]]) -> dict[str, dict[str, float]]:
     """{label: {metric: mean over seeds}} of a table, as the dashboards' results tables take them."""
-    rows = {}
-    for key, label in table.rows:
-        entries = results.get(key, [])
-        metrics = sorted({name for entry in entries for name in entry["metrics"]})
-        rows[label] = {name: summarize(_values(entries, name))[0] for name in metrics}
-    return rows
+    return {label: {name: mean_and_std(values)[0] for name, values in _seed_values(results.get(key, [])).items()}
+            for key, label in table.rows}
 
 
 def log_to_dashboard(study: Study, results, root: Path, logger_name: str, times: Sequence[float],
