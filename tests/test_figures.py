@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
+import lightning as L
 import numpy as np
 import pytest
 import torch
@@ -13,6 +14,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from lfplatform.data.batch import Batch
 from lfplatform.data.structures import CLASS_NAMES
 from lfplatform.evaluation import CLASS_RGB, class_colors
+from lfplatform.evaluation.dashboard_figures import DashboardFigures
 from lfplatform.evaluation.figures import (
     FigureInputError,
     bev_figure,
@@ -24,6 +26,7 @@ from lfplatform.evaluation.figures import (
 )
 from lfplatform.metrics import TrajectoryCalibration
 from lfplatform.model.outputs import HeadOutput
+from lfplatform.training.module import EvaluationResults
 
 CLASSES = ("background", "vehicle", "pedestrian")
 HEIGHT, WIDTH, STEPS = 8, 96, 4
@@ -239,3 +242,55 @@ def test_log_calibration_figure_and_send_image_count(tmp_path):
     assert key == "val/calibration" and step == 7
     assert_image(image)
     assert send_image([CSVLogger(tmp_path, name="run")], "val/x", image, 0) == 0
+
+
+class FigureSource(L.LightningModule):
+    """Evaluates like LaserFlowModule: each step returns the figure inputs, each epoch sets evaluation_results."""
+
+    def __init__(self, loggers) -> None:
+        super().__init__()
+        self.fake = fake_module(loggers)
+        self.classes, self.class_lookup, self.future_interval = self.fake.classes, self.fake.class_lookup, 0.5
+        self.evaluation_results = None
+        self.steps = 0
+
+    @property
+    def loggers(self):
+        return self.fake.loggers
+
+    def _step(self) -> dict:
+        self.steps += 1
+        _, head, detections, targets = validation_inputs()
+        return {"head_output": head, "detections": detections, "targets": targets}
+
+    def validation_step(self, batch, batch_idx):
+        return self._step()
+
+    def test_step(self, batch, batch_idx):
+        return self._step()
+
+    def on_validation_epoch_end(self):
+        self.evaluation_results = EvaluationResults("val", self.global_step, {}, calibration_results())
+
+    def on_test_epoch_end(self):
+        self.evaluation_results = EvaluationResults("test", self.global_step, {}, calibration_results())
+
+
+@pytest.mark.parametrize("batches", [0, 2])
+def test_dashboard_figures_callback_sends_the_first_batches_and_the_calibration_of_each_epoch(tmp_path, batches):
+    recorder = ImageRecorder()
+    module = FigureSource([recorder])
+    trainer = L.Trainer(logger=False, callbacks=[DashboardFigures(batches)], limit_val_batches=3, limit_test_batches=3,
+                        enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path)
+    loader = torch.utils.data.DataLoader(range(4), collate_fn=lambda _: validation_inputs()[0])
+    trainer.validate(module, loader, verbose=False)
+    trainer.test(module, loader, verbose=False)
+    assert module.steps == 6
+    expected = ["val/range_image", "val/bev"] * batches + ["val/calibration"] if batches else []
+    expected += (["test/range_image", "test/bev"] * batches + ["test/calibration"]) if batches else []
+    assert [key for key, *_ in recorder.images] == expected
+
+
+def test_dashboard_figures_rejects_a_bad_count():
+    with pytest.raises(ValueError, match="evaluation.log_images"):
+        DashboardFigures(-1)

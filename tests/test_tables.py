@@ -17,7 +17,7 @@ from lfplatform.evaluation.tables import (
     write_results,
 )
 
-# As LaserFlowModule.last_metrics holds them: AP as a fraction, L2 in metres.
+# As LaserFlowModule.evaluation_results.metrics holds them: AP as a fraction, L2 in metres.
 METRICS = {
     "AP/vehicle": 0.8531,
     "AP/pedestrian": float("nan"),

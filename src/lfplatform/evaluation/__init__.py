@@ -1,7 +1,8 @@
 """Evaluation outputs: dashboard figures, predictions as MCAP for Foxglove, the paper-style results tables.
 
 - :mod:`lfplatform.evaluation.figures`: range-image, BEV and calibration figures as (H, W, 3) uint8 RGB arrays,
-  and the logger plumbing (:func:`log_validation_figures`, :func:`log_calibration_figure`).
+  and the logger plumbing (:func:`log_validation_figures`, :func:`log_calibration_figure`);
+  :mod:`lfplatform.evaluation.dashboard_figures`: :class:`DashboardFigures`, the Lightning callback that sends them.
 - :mod:`lfplatform.evaluation.prediction_log`: :func:`write_prediction_log` / :func:`read_prediction_log`.
 - :mod:`lfplatform.evaluation.tables`: :func:`write_results`, :func:`log_results_table`.
 
@@ -22,6 +23,7 @@ _EXPORTS = {
         "FigureInputError", "bev_figure", "calibration_figure", "log_calibration_figure", "log_validation_figures",
         "range_image_figure", "send_image",
     ),
+    "lfplatform.evaluation.dashboard_figures": ("DashboardFigures",),
     "lfplatform.evaluation.prediction_log": (
         "PredictionLogError", "PredictionTopics", "read_prediction_log", "write_prediction_log",
     ),

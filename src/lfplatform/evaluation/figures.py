@@ -8,8 +8,9 @@ The forecast uncertainty at step t is the ellipse with semi-axes (b^x_t, b^y_t),
 along- and cross-track, rotated by the predicted heading phi_t: each axis of a Laplace(0, b) holds the error
 within one scale with probability 1 - 1/e (63 %).
 
-:func:`log_validation_figures` has the signature of ``LaserFlowModule.figure_hooks`` entries; it and
-:func:`log_calibration_figure` send the images to every logger of ``module.loggers`` that takes images.
+:func:`log_validation_figures` and :func:`log_calibration_figure` send the images to every logger of
+``module.loggers`` that takes images; :class:`lfplatform.evaluation.dashboard_figures.DashboardFigures` calls them
+during validation and test.
 """
 
 from __future__ import annotations
@@ -412,7 +413,7 @@ def _is_global_zero(module: Any) -> bool:
 def log_validation_figures(
     module: Any, batch: Any, head_output: Any, detections: list[dict], targets: list[dict], *, stage: str = "val"
 ) -> None:
-    """Figure hook (``LaserFlowModule.figure_hooks``): range-image and BEV figures of the batch's first frame,
+    """Range-image and BEV figures of the batch's first frame (``DashboardFigures``, per evaluation batch),
     sent as f"{stage}/range_image" and f"{stage}/bev" to every image-taking logger of ``module.loggers``.
 
     Uses ``module.classes`` (head classes, background first), ``module.class_lookup`` (global -> head class),
@@ -439,8 +440,8 @@ def log_validation_figures(
 
 
 def log_calibration_figure(module: Any, calibration: Mapping[str, Any], *, stage: str = "val") -> None:
-    """Epoch-end calibration figure (``module.last_calibration``) as f"{stage}/calibration" to every image-taking
-    logger of ``module.loggers``; labels the curves in seconds when ``module.future_interval`` is set."""
+    """Epoch-end calibration figure (``module.evaluation_results.calibration``) as f"{stage}/calibration" to every
+    image-taking logger of ``module.loggers``; labels the curves in seconds when ``module.future_interval`` is set."""
     if not _is_global_zero(module):
         return
     loggers = list(getattr(module, "loggers", None) or [])

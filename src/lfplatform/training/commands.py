@@ -284,11 +284,14 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
     from lfplatform.curriculum.callback import AlphaAnnealing
+    from lfplatform.evaluation.dashboard_figures import DashboardFigures
     from lfplatform.training.checkpointing import LastCheckpoint, TrainingCounters
     from lfplatform.training.console import progress_callback
 
     # a terminal gets Rich's bar, other output (SLURM, nohup) a line every log_every_n_steps steps
     callbacks: list = [progress_callback(int(cfg.trainer.get("log_every_n_steps") or 50))]
+    # range-image / BEV figures of the first evaluation.log_images batches, calibration curves after each epoch
+    callbacks.append(DashboardFigures(int(cfg.evaluation.get("log_images", 0))))
     if command == "fit":
         every = cfg.get("checkpoint_every_n_steps")
         if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 0):
@@ -327,9 +330,10 @@ def report_results(cfg: DictConfig, trainer: L.Trainer, module, stage: str, run_
     classes = module.classes[1:]
     times = tuple(float(t) for t in cfg.evaluation.forecast_times)
     iou = {name: float(cfg.evaluation.ap_iou.get(name, 0.5)) for name in classes}
-    metrics = module.last_metrics
+    metrics = module.evaluation_results.metrics
     write_text_atomic(run_dir / f"metrics_{stage}.json", strict_json(metrics, indent=2, sort_keys=True))
-    write_calibration(run_dir / f"calibration_{stage}.json", module.last_calibration, module.future_interval)
+    write_calibration(run_dir / f"calibration_{stage}.json", module.evaluation_results.calibration,
+                      module.future_interval)
     log_results_table(trainer.loggers, stage, metrics, classes, times, step=trainer.global_step, iou_thresholds=iou)
     # Last: `lfplatform ablate` takes an existing results_<stage>.json as "this step finished".
     write_results(run_dir, stage, metrics, classes, times, iou_thresholds=iou)
@@ -445,7 +449,8 @@ def run(command: str, cfg: DictConfig) -> None:
         with _checkpoint_fits(checkpoint):
             trainer.fit(module, datamodule=datamodule, ckpt_path=str(checkpoint) if checkpoint else None,
                         weights_only=True)
-        if module.last_metrics_step != trainer.global_step:  # no validation ran at the final step
+        results = module.evaluation_results
+        if results is None or results.step != trainer.global_step:  # no validation ran at the final step
             trainer.validate(module, datamodule=datamodule, verbose=False)
         # last.ckpt is written at validations (and every N steps); make it the final state whatever the interval.
         save_last_checkpoint(trainer, run_dir / "checkpoints")

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Any, Callable
+from dataclasses import dataclass
+from typing import Any
 
 import lightning as L
 import torch
@@ -21,7 +22,6 @@ from lfplatform.data.structures import CLASS_NAMES
 from lfplatform.decode.postprocess import detect_objects
 from lfplatform.decode.zero_motion import apply_forecast, check_forecast
 from lfplatform.errors import UserError
-from lfplatform.evaluation.figures import log_calibration_figure, log_validation_figures
 from lfplatform.losses import LaserFlowLoss
 from lfplatform.metrics import BEVAveragePrecision, ForecastL2AtRecall, RegionOfInterest, TrajectoryCalibration
 from lfplatform.model.network import LaserFlowNet
@@ -37,9 +37,18 @@ class EvaluationConfigError(UserError, ValueError):
 # The one level of a run without difficulty levels (evaluation.levels empty): every ground truth counts.
 ALL_LEVELS = "all"
 
-# Hooks through which dashboards receive figures during evaluation: called as hook(module, batch, head_output,
-# detections, targets, stage=stage) on the first `evaluation.log_images` batches of each validation/test epoch.
-ValidationFigureHook = Callable[..., None]
+
+
+@dataclass(frozen=True)
+class EvaluationResults:
+    """What one validation / test epoch measured, as ``LaserFlowModule.evaluation_results`` holds it after the
+    epoch: the metrics (AP as a fraction, L2 in metres, NaN for a class absent from the split; names as in
+    :mod:`lfplatform.evaluation.tables`) and ``TrajectoryCalibration.compute()``'s curves (CPU tensors)."""
+
+    stage: str
+    step: int
+    metrics: dict[str, float]
+    calibration: dict[str, Any]
 
 
 class LaserFlowModule(L.LightningModule):
@@ -83,10 +92,7 @@ class LaserFlowModule(L.LightningModule):
         lookup = [self.classes.index(name) if name in self.classes else 0 for name in CLASS_NAMES]
         self.register_buffer("class_lookup", torch.tensor(lookup, dtype=torch.long), persistent=False)
         self.skipped_steps = 0
-        self.figure_hooks: list[ValidationFigureHook] = [log_validation_figures]
-        self.last_metrics: dict[str, float] = {}
-        self.last_calibration: dict[str, Any] = {}
-        self.last_metrics_step = -1
+        self.evaluation_results: EvaluationResults | None = None  # of the latest validation / test epoch
         self._forward_seconds, self._forward_samples = 0.0, 0
         diagnostics = dict((config or {}).get("diagnostics") or {})
         self.grad_norm_every = int(diagnostics.get("grad_norm_every", 0))
@@ -221,13 +227,15 @@ class LaserFlowModule(L.LightningModule):
             norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads if g is not None]))
             self.log(f"train/grad_norm_shared_{name}", norm, on_step=True, on_epoch=False, batch_size=1)
 
-    def validation_step(self, batch: Batch, batch_idx: int) -> None:
-        self._evaluate_batch("val", batch, batch_idx)
+    def validation_step(self, batch: Batch, batch_idx: int) -> dict[str, Any]:
+        return self._evaluate_batch("val", batch)
 
-    def test_step(self, batch: Batch, batch_idx: int) -> None:
-        self._evaluate_batch("test", batch, batch_idx)
+    def test_step(self, batch: Batch, batch_idx: int) -> dict[str, Any]:
+        return self._evaluate_batch("test", batch)
 
-    def _evaluate_batch(self, stage: str, batch: Batch, batch_idx: int) -> None:
+    def _evaluate_batch(self, stage: str, batch: Batch) -> dict[str, Any]:
+        """Updates the metrics; returns what callbacks get as ``outputs`` (the dashboard figures draw it):
+        {"head_output": HeadOutput, "detections": per-frame objects, "targets": per-frame ground truth}."""
         started = time.perf_counter()
         out = self.network(batch)
         if out.logits.is_cuda:
@@ -243,9 +251,7 @@ class LaserFlowModule(L.LightningModule):
             self.forecast_metrics[level].update(detections, targets)
         self.calibration_metric.update(detections, targets)
         self._update_pixel_scores(out, batch)
-        if batch_idx < int(self.evaluation_cfg.get("log_images", 0)):
-            for hook in self.figure_hooks:
-                hook(self, batch, out, detections, targets, stage=stage)
+        return {"head_output": out, "detections": detections, "targets": targets}
 
     def _update_pixel_scores(self, out, batch: Batch) -> None:
         """Classifier precision / recall over the current sweep's valid pixels: object (any foreground class)
@@ -294,14 +300,11 @@ class LaserFlowModule(L.LightningModule):
             results["runtime/forward_ms_per_sample"] = 1000.0 * self._forward_seconds / self._forward_samples
         results["model/parameters"] = float(sum(p.numel() for p in self.network.parameters()))
         self._forward_seconds, self._forward_samples = 0.0, 0
-        self.last_calibration = {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in calibration.items()}
-        if int(self.evaluation_cfg.get("log_images", 0)) > 0:
-            log_calibration_figure(self, self.last_calibration, stage=stage)
+        curves = {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in calibration.items()}
         for metric in (*self.ap_metrics.values(), *self.forecast_metrics.values(), self.calibration_metric,
                        self.pixel_precision, self.pixel_recall):
             metric.reset()
-        self.last_metrics = results
-        self.last_metrics_step = self.global_step
+        self.evaluation_results = EvaluationResults(stage, self.global_step, results, curves)
         finite = {f"{stage}/{k}": v for k, v in results.items() if v == v}  # NaN: class absent from this split
         if finite:
             self.log_dict(finite, sync_dist=False)
