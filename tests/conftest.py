@@ -75,14 +75,14 @@ def trained_checkpoint(dataset_cache, tmp_path_factory):
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    from lfplatform.cli import _config_dir
+    from lfplatform import configs_dir
     from lfplatform.training import commands
 
-    overrides = ["+fusion=proposed", "+curriculum=uncertainty", "+head=vehicle", "data=sim_small",
+    overrides = ["fusion=proposed", "curriculum=uncertainty", "head=vehicle", "data=sim_small",
                  f"data.source.cache_dir={dataset_cache}",
                  *[item for item in TINY_RUN if not item.startswith(("trainer.", "logger="))]]
     GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=_config_dir(), version_base="1.3"):
+    with initialize_config_dir(config_dir=configs_dir(), version_base="1.3"):
         cfg = compose(config_name="lfplatform", overrides=overrides)
     GlobalHydra.instance().clear()
     L.seed_everything(0)
