@@ -144,6 +144,8 @@ def write_dataset(root: Path, demo_keyframe: bool = False) -> Path:
     tables["sensor"] = [{"token": "lidar", "channel": "LIDAR_TOP", "modality": "lidar"}]
     tables["calibrated_sensor"] = [{"token": "cs0", "sensor_token": "lidar", "translation": list(LIDAR_MOUNT),
                                     "rotation": _quaternion(lidar_to_ego()[:3, :3]), "camera_intrinsic": []}]
+    attributes = {CAR: "vehicle.moving", PED: "pedestrian.standing", MOTO: "cycle.without_rider"}
+    tables["attribute"] = [{"token": f"attr{i}", "name": name, "description": ""} for i, name in attributes.items()]
     tables["visibility"] = [{"token": "4", "level": "v80-100", "description": "visibility of whole object"}]
     names = ["vehicle.car", "human.pedestrian.adult", "movable_object.trafficcone", "vehicle.motorcycle"]
     tables["category"] = [{"token": f"cat{k}", "name": name, "description": ""} for k, name in enumerate(names)]
@@ -184,6 +186,7 @@ def write_dataset(root: Path, demo_keyframe: bool = False) -> Path:
             tables["sample_annotation"].append(_annotation(
                 tokens[n], sample_tokens[k], f"inst{instance}", center(sweep_time(KEYFRAMES[k])), yaw, lwh,
                 tokens[n - 1] if n else "", tokens[n + 1] if n + 1 < len(tokens) else "", 10))
+            tables["sample_annotation"][-1]["attribute_tokens"] = [f"attr{instance}"] if instance in attributes else []
         tables["instance"].append({"token": f"inst{instance}", "category_token": category,
                                    "nbr_annotations": len(tokens),
                                    "first_annotation_token": tokens[0], "last_annotation_token": tokens[-1]})
@@ -208,10 +211,16 @@ def scene(dataset):
 
 def test_registered_and_category_mapping():
     assert SOURCE.get("nuscenes") is NuScenesSource
-    expected = {"vehicle.car": 1, "vehicle.bus.bendy": 1, "vehicle.emergency.police": 1, "vehicle.trailer": 1,
-                "vehicle.construction": 1, "human.pedestrian.stroller": 2, "vehicle.bicycle": 3,
-                "vehicle.motorcycle": 3, "movable_object.barrier": 0, "animal": 0, "vehicle.ego": 0}
-    assert {name: category_class_id(name) for name in expected} == expected
+    paper = {"vehicle.car": 1, "vehicle.bus.bendy": 1, "vehicle.emergency.police": 1, "vehicle.trailer": 1,
+             "vehicle.construction": 1, "human.pedestrian.stroller": 2, "human.pedestrian.adult": 2,
+             "vehicle.bicycle": 3, "vehicle.motorcycle": 3, "movable_object.barrier": 0, "animal": 0, "vehicle.ego": 0}
+    assert {name: category_class_id(name, "paper") for name in paper} == paper
+    # the devkit's detection classes: emergency vehicles, strollers (and wheelchairs, personal mobility) ignored
+    devkit = {**paper, "vehicle.emergency.police": 0, "human.pedestrian.stroller": 0,
+              "human.pedestrian.wheelchair": 0, "human.pedestrian.personal_mobility": 0}
+    assert {name: category_class_id(name) for name in devkit} == devkit
+    with pytest.raises(NuScenesSourceError, match="category_mapping"):
+        NuScenesSource(SENSOR, "/", category_mapping="mmdet")
 
 
 def test_splits_sweep_chain_and_poses(dataset, scene):

@@ -23,6 +23,7 @@ data:
     root: ${data.root}
     version: ${data.version}
     require_labels: true
+    category_mapping: devkit  # or paper (emergency vehicles, strollers, wheelchairs counted); docs/data.md
 evaluation:
   roi: nuscenes
   forecast_recall: {vehicle: 0.6, pedestrian: 0.6, bicycle: 0.6}

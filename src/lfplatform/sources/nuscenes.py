@@ -21,11 +21,15 @@ Conversions from nuScenes to lfplatform's conventions (:mod:`lfplatform.data.str
   ``box_velocity`` rotated into the sensor frame (0 where it cannot be estimated: an object annotated once);
   ``num_points`` is ``num_lidar_pts``; ``point_track`` comes from points-in-box on the keyframe sweep;
   ``track_id`` is the row of the object's ``instance`` in the version's instance table (stable per version).
-- Classes (:data:`CATEGORY_CLASSES`): cars, trucks, buses, construction and emergency vehicles and trailers
-  are vehicles; every ``human.pedestrian.*`` is a pedestrian; bicycles *and motorcycles* are bicycles: both
-  are small two-wheelers ridden in traffic, similar in size and shape, and nuScenes has too few of either for
-  a class of its own. Other categories (animals, barriers, cones, debris, ...) are not objects: their points
-  are background.
+- Classes (``category_mapping``): ``devkit`` (the default) names each category with the devkit's
+  ``category_to_detection_name`` and groups those names (:data:`DETECTION_CLASSES`): cars, trucks, buses,
+  construction vehicles and trailers are vehicles, pedestrians are pedestrians, bicycles *and motorcycles*
+  are bicycles (small two-wheelers ridden in traffic, similar in size and shape; nuScenes has too few of
+  either for a class of its own); categories the devkit does not evaluate (emergency vehicles, strollers,
+  wheelchairs, personal mobility) are background, as in the devkit and mmdet3d. ``paper``
+  (:data:`CATEGORY_CLASSES`) also counts emergency vehicles as vehicles and every ``human.pedestrian.*`` as a
+  pedestrian. Other categories (animals, barriers, cones, debris, ...) are not objects: their points are
+  background.
 
 Splits are the devkit's official ones (``create_splits_scenes``): ``v1.0-trainval`` train/val, ``v1.0-mini``
 mini_train/mini_val; ``test`` is the val split, except for ``v1.0-test`` whose only split is its (unlabelled)
@@ -68,6 +72,19 @@ CATEGORY_CLASSES: dict[str, str] = {
     "vehicle.motorcycle": "bicycle",
 }
 
+# Devkit detection name (category_to_detection_name) -> global class name, for category_mapping=devkit.
+DETECTION_CLASSES: dict[str, str] = {
+    "car": "vehicle",
+    "truck": "vehicle",
+    "bus": "vehicle",
+    "construction_vehicle": "vehicle",
+    "trailer": "vehicle",
+    "pedestrian": "pedestrian",
+    "bicycle": "bicycle",
+    "motorcycle": "bicycle",
+}
+CATEGORY_MAPPINGS = ("devkit", "paper")
+
 # nuScenes split names per version: lfplatform split -> devkit split.
 VERSION_SPLITS: dict[str, dict[str, str]] = {
     "v1.0-trainval": {"train": "train", "val": "val", "test": "val"},
@@ -95,8 +112,15 @@ def _devkit() -> Any:
     return nuscenes
 
 
-def category_class_id(category: str) -> int:
-    """Global class id of a nuScenes category name (0: not an lfplatform object)."""
+def category_class_id(category: str, mapping: str = "devkit") -> int:
+    """Global class id of a nuScenes category name under ``mapping`` (``devkit`` or ``paper``; 0: not an
+    lfplatform object)."""
+    if mapping == "devkit":
+        from nuscenes.eval.detection.utils import category_to_detection_name
+
+        return CLASS_IDS.get(DETECTION_CLASSES.get(category_to_detection_name(category), ""), 0)
+    if mapping != "paper":
+        raise NuScenesSourceError(f"unknown category mapping '{mapping}'; use one of {', '.join(CATEGORY_MAPPINGS)}")
     for pattern, class_name in CATEGORY_CLASSES.items():
         if category == pattern or (pattern.endswith(".") and category.startswith(pattern)):
             return CLASS_IDS[class_name]
@@ -163,6 +187,8 @@ class NuScenesSource:
         root: the nuScenes folder holding ``<version>/`` (the JSON tables), ``samples/`` and ``sweeps/``.
         version: ``v1.0-trainval``, ``v1.0-mini`` or ``v1.0-test``.
         require_labels: refuse scenes without annotations (``v1.0-test``); ``load`` may override it.
+        category_mapping: ``devkit`` or ``paper``: which nuScenes categories are which lfplatform class (see
+            the module docstring).
 
     The devkit's ``NuScenes`` tables are loaded on first use in each process (not pickled to workers).
     """
@@ -173,6 +199,7 @@ class NuScenesSource:
         root: str | Path,
         version: str = "v1.0-trainval",
         require_labels: bool = True,
+        category_mapping: str = "devkit",
     ) -> None:
         if root is None or str(root) in ("", "???"):
             raise NuScenesSourceError(
@@ -185,6 +212,11 @@ class NuScenesSource:
             )
         if version not in VERSION_SPLITS:
             raise NuScenesSourceError(f"unknown nuScenes version '{version}'; use one of {', '.join(VERSION_SPLITS)}")
+        if category_mapping not in CATEGORY_MAPPINGS:
+            raise NuScenesSourceError(
+                f"data.source.category_mapping={category_mapping} is not a mapping; use one of {', '.join(CATEGORY_MAPPINGS)}"
+            )
+        self.category_mapping = category_mapping
         self.sensor = sensor
         self.root = Path(root).expanduser()
         self.version = version
@@ -263,6 +295,10 @@ class NuScenesSource:
                 break
             later.append(record)
         return earlier[::-1] + later
+
+    def sweep_record(self, scene_id: str | os.PathLike, index: int) -> dict[str, Any]:
+        """The LIDAR_TOP sample_data record of sweep ``index`` of a scene (``Scene.sweeps[index]``)."""
+        return self._lidar_records(self._scene_record(scene_id))[index]
 
     def _labels_wanted(self, require_labels: bool | None) -> bool:
         """Whether scenes get keyframe labels; raises when they are required but the version has none."""
@@ -380,7 +416,8 @@ class NuScenesSource:
         """The sample's annotations of lfplatform classes, in the keyframe sweep's sensor frame."""
         nusc = self.nusc
         annotations = [nusc.get("sample_annotation", token) for token in nusc.get("sample", sample_token)["anns"]]
-        class_id = np.array([category_class_id(a["category_name"]) for a in annotations], dtype=np.int64)
+        categories = [a["category_name"] for a in annotations]
+        class_id = np.array([category_class_id(c, self.category_mapping) for c in categories], dtype=np.int64)
         annotations = [a for a, c in zip(annotations, class_id) if c > 0]
         class_id = class_id[class_id > 0]
         m = len(annotations)

@@ -264,7 +264,9 @@ def build_callbacks(cfg: DictConfig, run_dir: Path) -> list:
         if not isinstance(callback, Callback):
             raise ConfigValueError(f"callbacks.{name}: {options['_target_']} is not a Lightning Callback")
         callbacks.append(callback)
-    return callbacks
+    from lfplatform.evaluation.nuscenes_results import nuscenes_callbacks
+
+    return callbacks + nuscenes_callbacks(cfg, run_dir)  # results_nusc.json + devkit metrics at `test`
 
 
 def _wandb_account_configured() -> bool:

@@ -224,10 +224,12 @@ class LaserFlowModule(L.LightningModule):
     def validation_step(self, batch: Batch, batch_idx: int) -> None:
         self._evaluate_batch("val", batch, batch_idx)
 
-    def test_step(self, batch: Batch, batch_idx: int) -> None:
-        self._evaluate_batch("test", batch, batch_idx)
+    def test_step(self, batch: Batch, batch_idx: int) -> list[dict[str, torch.Tensor]]:
+        """Evaluates the batch; returns its detections (for callbacks' on_test_batch_end, e.g. the nuScenes
+        submission)."""
+        return self._evaluate_batch("test", batch, batch_idx)
 
-    def _evaluate_batch(self, stage: str, batch: Batch, batch_idx: int) -> None:
+    def _evaluate_batch(self, stage: str, batch: Batch, batch_idx: int) -> list[dict[str, torch.Tensor]]:
         started = time.perf_counter()
         out = self.network(batch)
         if out.logits.is_cuda:
@@ -246,6 +248,7 @@ class LaserFlowModule(L.LightningModule):
         if batch_idx < int(self.evaluation_cfg.get("log_images", 0)):
             for hook in self.figure_hooks:
                 hook(self, batch, out, detections, targets, stage=stage)
+        return detections
 
     def _update_pixel_scores(self, out, batch: Batch) -> None:
         """Classifier precision / recall over the current sweep's valid pixels: object (any foreground class)
