@@ -111,6 +111,8 @@ def test_wrong_boxes_lower_the_score(source, tmp_path):
     summary = evaluate_submission(source.nusc, path, HEAD_CLASSES[1:], "devkit")
     assert summary["mean_ap"] == pytest.approx(0.5, abs=1e-6)
     assert summary["tp_errors"]["trans_err"] == pytest.approx(1.5, abs=1e-3)
+    write_submission(path, {token: [] for token in results})  # a model that detects nothing
+    assert evaluate_submission(source.nusc, path, HEAD_CLASSES[1:], "devkit")["mean_ap"] == 0.0
 
 
 def test_heights_from_the_points_in_the_footprint():
@@ -152,3 +154,30 @@ def test_test_callback_writes_the_submission_and_logs_devkit_metrics(dataset, tm
     assert logged["test/nusc/mAP"] == pytest.approx(1.0, abs=1e-6) and math.isfinite(logged["test/nusc/NDS"])
     assert module.last_metrics["nusc/mAP"] == logged["test/nusc/mAP"]
     assert EGO_YAW  # the frames are turned: the global-frame checks above go through sensor_to_world
+
+
+def test_lfplatform_test_on_nuscenes_writes_results_and_devkit_metrics(dataset, tmp_path, monkeypatch):
+    """A real Trainer.test through the callbacks `lfplatform test` builds (the fixture's one scene is in
+    mini_train, so the test split is pointed there)."""
+    import lightning as L
+
+    from lfplatform.sources import nuscenes as nuscenes_source
+    from lfplatform.training import commands
+
+    monkeypatch.setitem(nuscenes_source.VERSION_SPLITS["v1.0-mini"], "test", "mini_train")
+    cfg = _compose(["data=nuscenes", f"data.root={dataset}", f"data.version={VERSION}", "data.num_workers=0",
+                    "data.batch_size=2", "head=multiclass",
+                    "model.backbone.channels=8", "model.backbone.num_stages=2"])
+    datamodule = commands.build_datamodule(cfg)
+    module = commands.build_module(cfg, datamodule)
+    callbacks = commands.build_callbacks(cfg, tmp_path)
+    assert any(isinstance(callback, NuScenesResults) for callback in callbacks)
+    trainer = L.Trainer(logger=False, callbacks=callbacks, enable_progress_bar=False, enable_model_summary=False,
+                        accelerator="cpu")
+    trainer.test(module, datamodule=datamodule, verbose=False)
+    data = json.loads((tmp_path / "results_nusc.json").read_text())
+    assert sorted(data["results"]) == ["sample1", "sample2", "sample3", "sample4"]
+    load_prediction(str(tmp_path / "results_nusc.json"), 500, DetectionBox)  # the devkit accepts it
+    summary = json.loads((tmp_path / "metrics_summary.json").read_text())
+    assert set(summary["mean_dist_aps"]) == {"car", "pedestrian", "bicycle"}
+    assert math.isfinite(module.last_metrics["nusc/mAP"]) and math.isfinite(module.last_metrics["nusc/NDS"])

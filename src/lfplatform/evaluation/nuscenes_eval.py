@@ -21,7 +21,7 @@ from typing import Any
 from lfplatform.atomic_files import write_text_atomic
 from lfplatform.data.structures import CLASS_NAMES
 from lfplatform.evaluation.nuscenes_export import DETECTION_NAMES
-from lfplatform.sources.nuscenes import category_class_id
+from lfplatform.sources.nuscenes import NuScenesSourceError, category_class_id
 
 CONFIG_NAME = "detection_cvpr_2019"
 # metrics_summary.json key -> logged name (test/nusc/<name>)
@@ -44,7 +44,10 @@ def ground_truth_boxes(nusc: Any, sample_tokens: list[str], head_classes: list[s
                 continue
             attributes = annotation["attribute_tokens"]
             if len(attributes) > 1:
-                raise ValueError(f"sample_annotation {token} has {len(attributes)} attributes; nuScenes gives at most one")
+                raise NuScenesSourceError(
+                    f"sample_annotation {token} has {len(attributes)} attributes where nuScenes gives at most one; "
+                    "the tables are damaged or not from nuScenes"
+                )
             sample_boxes.append(DetectionBox(
                 sample_token=sample_token,
                 translation=annotation["translation"],
@@ -60,13 +63,23 @@ def ground_truth_boxes(nusc: Any, sample_tokens: list[str], head_classes: list[s
     return boxes
 
 
+def _filtered(nusc: Any, boxes: Any, class_range: dict[str, float]) -> Any:
+    """The devkit's ``add_center_dist`` + ``filter_eval_boxes`` (range, bike racks, empty boxes); boxes with no
+    box at all stay as they are (the devkit's filter refuses them: a model that detects nothing scores 0)."""
+    from nuscenes.eval.common.loaders import add_center_dist, filter_eval_boxes
+
+    if not any(len(boxes[token]) for token in boxes.sample_tokens):
+        return boxes
+    return filter_eval_boxes(nusc, add_center_dist(nusc, boxes), class_range)
+
+
 def evaluate_submission(
     nusc: Any, result_path: Path, head_classes: list[str], mapping: str, output_dir: Path | None = None
 ) -> dict[str, Any]:
     """The devkit's metrics summary of a ``results_nusc.json`` over its samples (``mean_ap``, ``nd_score``,
     ``tp_errors``, ``label_aps``, ...), also written to ``output_dir/metrics_summary.json`` when given."""
     from nuscenes.eval.common.config import config_factory
-    from nuscenes.eval.common.loaders import add_center_dist, filter_eval_boxes, load_prediction
+    from nuscenes.eval.common.loaders import load_prediction
     from nuscenes.eval.detection.algo import accumulate, calc_ap, calc_tp
     from nuscenes.eval.detection.constants import TP_METRICS
     from nuscenes.eval.detection.data_classes import DetectionBox, DetectionMetricDataList, DetectionMetrics
@@ -78,8 +91,8 @@ def evaluate_submission(
     predictions, meta = load_prediction(str(result_path), config.max_boxes_per_sample, DetectionBox)
     sample_tokens = list(predictions.sample_tokens)
     ground_truth = ground_truth_boxes(nusc, sample_tokens, head_classes, mapping)
-    predictions = filter_eval_boxes(nusc, add_center_dist(nusc, predictions), config.class_range)
-    ground_truth = filter_eval_boxes(nusc, add_center_dist(nusc, ground_truth), config.class_range)
+    predictions = _filtered(nusc, predictions, config.class_range)
+    ground_truth = _filtered(nusc, ground_truth, config.class_range)
 
     curves = DetectionMetricDataList()
     metrics = DetectionMetrics(config)
