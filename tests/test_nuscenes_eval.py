@@ -157,10 +157,8 @@ def test_test_callback_writes_the_submission_and_logs_devkit_metrics(dataset, tm
 
 
 def test_lfplatform_test_on_nuscenes_writes_results_and_devkit_metrics(dataset, tmp_path, monkeypatch):
-    """A real Trainer.test through the callbacks `lfplatform test` builds (the fixture's one scene is in
+    """A real Trainer.test with the trainer `lfplatform test` builds (the fixture's one scene is in
     mini_train, so the test split is pointed there)."""
-    import lightning as L
-
     from lfplatform.sources import nuscenes as nuscenes_source
     from lfplatform.training import commands
 
@@ -170,10 +168,9 @@ def test_lfplatform_test_on_nuscenes_writes_results_and_devkit_metrics(dataset, 
                     "model.backbone.channels=8", "model.backbone.num_stages=2"])
     datamodule = commands.build_datamodule(cfg)
     module = commands.build_module(cfg, datamodule)
-    callbacks = commands.build_callbacks(cfg, tmp_path)
-    assert any(isinstance(callback, NuScenesResults) for callback in callbacks)
-    trainer = L.Trainer(logger=False, callbacks=callbacks, enable_progress_bar=False, enable_model_summary=False,
-                        accelerator="cpu")
+    assert not any(isinstance(c, NuScenesResults) for c in commands.build_trainer(cfg, tmp_path, "fit").callbacks)
+    trainer = commands.build_trainer(cfg, tmp_path, "test")
+    assert any(isinstance(callback, NuScenesResults) for callback in trainer.callbacks)
     trainer.test(module, datamodule=datamodule, verbose=False)
     data = json.loads((tmp_path / "results_nusc.json").read_text())
     assert sorted(data["results"]) == ["sample1", "sample2", "sample3", "sample4"]

@@ -264,9 +264,7 @@ def build_callbacks(cfg: DictConfig, run_dir: Path) -> list:
         if not isinstance(callback, Callback):
             raise ConfigValueError(f"callbacks.{name}: {options['_target_']} is not a Lightning Callback")
         callbacks.append(callback)
-    from lfplatform.evaluation.nuscenes_results import nuscenes_callbacks
-
-    return callbacks + nuscenes_callbacks(cfg, run_dir)  # results_nusc.json + devkit metrics at `test`
+    return callbacks
 
 
 def _wandb_account_configured() -> bool:
@@ -302,6 +300,10 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
             TrainingCounters(),  # the non-finite-loss counter goes on counting after a resume
             AlphaAnnealing(),
         ]
+    if command == "test":
+        from lfplatform.evaluation.nuscenes_results import nuscenes_callbacks
+
+        callbacks += nuscenes_callbacks(cfg, run_dir)  # data=nuscenes: results_nusc.json + the devkit's metrics
     trainer_kwargs = dict(_container(cfg.trainer))
     trainer_kwargs.pop("runtime", None)  # not a Trainer argument: applied to the network by build_module
     for key in _TRAINER_COUNTS & set(trainer_kwargs):
