@@ -284,11 +284,13 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
     from lfplatform.curriculum.callback import AlphaAnnealing
+    from lfplatform.evaluation.validation_dashboard import ValidationDashboard
     from lfplatform.training.checkpointing import LastCheckpoint, TrainingCounters
     from lfplatform.training.console import progress_callback
 
     # a terminal gets Rich's bar, other output (SLURM, nohup) a line every log_every_n_steps steps
     callbacks: list = [progress_callback(int(cfg.trainer.get("log_every_n_steps") or 50))]
+    callbacks.append(ValidationDashboard())  # PR curves per class and hp_metric (the headline AP) per validation
     if command == "fit":
         every = cfg.get("checkpoint_every_n_steps")
         if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 0):
