@@ -102,3 +102,19 @@ def test_every_trainer_gets_the_dashboard_callback():
     for command in ("fit", "validate"):
         trainer = commands.build_trainer(cfg, commands.Path("/tmp") / "lfplatform-dashboard-test", command)
         assert sum(isinstance(c, ValidationDashboard) for c in trainer.callbacks) == 1
+
+
+def test_curves_reach_wandb_as_line_plots(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    from lightning.pytorch.loggers import WandbLogger
+
+    from lfplatform.evaluation.validation_dashboard import class_curves, send_curves
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    logger = WandbLogger(save_dir=str(tmp_path), mode="offline", project="lfplatform-test")
+    logged = []
+    monkeypatch.setattr(logger, "log_metrics", lambda metrics, step: logged.append((metrics, step)))
+    assert send_curves([logger], "val", class_curves(_metric()), step=3) == 2
+    assert [sorted(metrics) for metrics, _ in logged] == [["val/pr_curve/vehicle"], ["val/pr_curve/pedestrian"]]
+    plot = logged[0][0]["val/pr_curve/vehicle"]
+    assert plot.table.columns == ["recall", "precision"] and plot.table.data == [[0.5, 1.0], [0.5, 0.5]]
