@@ -124,6 +124,8 @@ def test_heights_from_the_points_in_the_footprint():
     # no points in the second footprint: the pedestrian default height on the frame's ground
     ground = float(torch.quantile(xyz[0, :, 2], 0.05))
     np.testing.assert_allclose(out[1, [2, 5]], [ground + 0.875, 1.75], atol=1e-6)
+    many = boxes_with_heights(boxes.repeat(20, 1), ["vehicle", "pedestrian"] * 20, xyz, valid)  # several chunks
+    np.testing.assert_allclose(many, np.tile(out, (20, 1)), atol=1e-9)
 
 
 def test_test_callback_writes_the_submission_and_logs_devkit_metrics(dataset, tmp_path):

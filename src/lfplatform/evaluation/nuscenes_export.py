@@ -42,6 +42,7 @@ ATTRIBUTES: dict[str, tuple[str, str]] = {  # class -> (moving, still)
 MIN_BOX_POINTS, MIN_POINT_HEIGHT = 3, 0.3
 # The devkit refuses more boxes per sample (DetectionConfig.max_boxes_per_sample).
 MAX_BOXES_PER_SAMPLE = 500
+_BOX_CHUNK = 16
 
 
 def boxes_with_heights(boxes: torch.Tensor, class_names: list[str], xyz: torch.Tensor, valid: torch.Tensor) -> np.ndarray:
@@ -58,15 +59,21 @@ def boxes_with_heights(boxes: torch.Tensor, class_names: list[str], xyz: torch.T
     boxes = boxes.detach().double().cpu()
     points = xyz.detach().double().cpu()[valid.cpu()]  # (P, 3)
     ground = float(torch.quantile(points[:, 2], 0.05)) if len(points) else 0.0
-    offset = points[None, :, :2] - boxes[:, None, :2]  # (N, P, 2)
-    cos, sin = torch.cos(boxes[:, 4:5]), torch.sin(boxes[:, 4:5])
-    along = offset[..., 0] * cos + offset[..., 1] * sin
-    across = -offset[..., 0] * sin + offset[..., 1] * cos
-    inside = (along.abs() <= 0.5 * boxes[:, 2:3]) & (across.abs() <= 0.5 * boxes[:, 3:4])  # (N, P)
-    z = points[None, :, 2].expand_as(inside)
-    top = torch.where(inside, z, -torch.inf).amax(dim=1) if len(points) else torch.full((len(boxes),), -torch.inf)
-    bottom = torch.where(inside, z, torch.inf).amin(dim=1) if len(points) else torch.full((len(boxes),), torch.inf)
-    measured = (inside.sum(dim=1) >= MIN_BOX_POINTS) & (top - bottom >= MIN_POINT_HEIGHT)
+    top = torch.full((len(boxes),), -torch.inf, dtype=torch.float64)
+    bottom = torch.full((len(boxes),), torch.inf, dtype=torch.float64)
+    count = torch.zeros(len(boxes), dtype=torch.int64)
+    for start in range(0, len(boxes) if len(points) else 0, _BOX_CHUNK):  # bounds the (boxes, points) temporaries
+        chunk, rows = boxes[start:start + _BOX_CHUNK], slice(start, start + _BOX_CHUNK)
+        offset = points[None, :, :2] - chunk[:, None, :2]  # (B, P, 2)
+        cos, sin = torch.cos(chunk[:, 4:5]), torch.sin(chunk[:, 4:5])
+        along = offset[..., 0] * cos + offset[..., 1] * sin
+        across = -offset[..., 0] * sin + offset[..., 1] * cos
+        inside = (along.abs() <= 0.5 * chunk[:, 2:3]) & (across.abs() <= 0.5 * chunk[:, 3:4])  # (B, P)
+        z = points[None, :, 2].expand_as(inside)
+        top[rows] = torch.where(inside, z, -torch.inf).amax(dim=1)
+        bottom[rows] = torch.where(inside, z, torch.inf).amin(dim=1)
+        count[rows] = inside.sum(dim=1)
+    measured = (count >= MIN_BOX_POINTS) & (top - bottom >= MIN_POINT_HEIGHT)
     default = torch.tensor([DEFAULT_HEIGHTS[name] for name in class_names], dtype=torch.float64)
     height = torch.where(measured, top - bottom, default)
     center_z = torch.where(measured, 0.5 * (top + bottom), ground + 0.5 * default)
