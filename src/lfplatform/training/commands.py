@@ -285,6 +285,7 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
 
     from lfplatform.curriculum.callback import AlphaAnnealing
     from lfplatform.evaluation.dashboard_figures import DashboardFigures
+    from lfplatform.evaluation.validation_dashboard import ValidationDashboard
     from lfplatform.training.checkpointing import LastCheckpoint, TrainingCounters
     from lfplatform.training.console import progress_callback
 
@@ -292,6 +293,7 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
     callbacks: list = [progress_callback(int(cfg.trainer.get("log_every_n_steps") or 50))]
     # range-image / BEV figures of the first evaluation.log_images batches, calibration curves after each epoch
     callbacks.append(DashboardFigures(int(cfg.evaluation.get("log_images", 0))))
+    callbacks.append(ValidationDashboard())  # PR curves per class and hp_metric (the headline AP) per validation
     if command == "fit":
         every = cfg.get("checkpoint_every_n_steps")
         if every is not None and (isinstance(every, bool) or not isinstance(every, int) or every < 0):
@@ -303,6 +305,10 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
             TrainingCounters(),  # the non-finite-loss counter goes on counting after a resume
             AlphaAnnealing(),
         ]
+    if command == "test":
+        from lfplatform.evaluation.nuscenes_results import nuscenes_callbacks
+
+        callbacks += nuscenes_callbacks(cfg, run_dir)  # data=nuscenes: results_nusc.json + the devkit's metrics
     trainer_kwargs = dict(_container(cfg.trainer))
     trainer_kwargs.pop("runtime", None)  # not a Trainer argument: applied to the network by build_module
     for key in _TRAINER_COUNTS & set(trainer_kwargs):
