@@ -136,7 +136,8 @@ def test_test_callback_writes_the_submission_and_logs_devkit_metrics(dataset, tm
     logger = SimpleNamespace(log_metrics=lambda values, step: logged.update(values))
     trainer = SimpleNamespace(datamodule=datamodule, world_size=1, is_global_zero=True, loggers=[logger],
                               global_step=3)
-    module = SimpleNamespace(classes=tuple(HEAD_CLASSES), future_interval=0.5, last_metrics={})
+    module = SimpleNamespace(classes=tuple(HEAD_CLASSES), future_interval=0.5,
+                             evaluation_results=SimpleNamespace(metrics={}))
     callback = NuScenesResults(tmp_path)
     callback.on_test_epoch_start(trainer, module)
     for batch_idx, batch in enumerate(datamodule.train_dataloader()):
@@ -146,7 +147,7 @@ def test_test_callback_writes_the_submission_and_logs_devkit_metrics(dataset, tm
              "labels": batch.box_class[b, keep[b]], "trajectory": batch.boxes[b, keep[b], :, :2]}
             for b in range(batch.batch_size)
         ]
-        callback.on_test_batch_end(trainer, module, detections, batch, batch_idx)
+        callback.on_test_batch_end(trainer, module, {"detections": detections}, batch, batch_idx)
     callback.on_test_end(trainer, module)
     submitted = json.loads((tmp_path / "results_nusc.json").read_text())["results"]
     assert sorted(submitted) == ["sample1", "sample2", "sample3", "sample4"]  # keyframes 12..42
@@ -154,7 +155,7 @@ def test_test_callback_writes_the_submission_and_logs_devkit_metrics(dataset, tm
     assert car["size"][:2] == pytest.approx([CAR_SIZE_LWH[1], CAR_SIZE_LWH[0]], abs=1e-4)
     assert (tmp_path / "metrics_summary.json").is_file()
     assert logged["test/nusc/mAP"] == pytest.approx(1.0, abs=1e-6) and math.isfinite(logged["test/nusc/NDS"])
-    assert module.last_metrics["nusc/mAP"] == logged["test/nusc/mAP"]
+    assert module.evaluation_results.metrics["nusc/mAP"] == logged["test/nusc/mAP"]
     assert EGO_YAW  # the frames are turned: the global-frame checks above go through sensor_to_world
 
 
@@ -179,4 +180,4 @@ def test_lfplatform_test_on_nuscenes_writes_results_and_devkit_metrics(dataset, 
     load_prediction(str(tmp_path / "results_nusc.json"), 500, DetectionBox)  # the devkit accepts it
     summary = json.loads((tmp_path / "metrics_summary.json").read_text())
     assert set(summary["mean_dist_aps"]) == {"car", "pedestrian", "bicycle"}
-    assert math.isfinite(module.last_metrics["nusc/mAP"]) and math.isfinite(module.last_metrics["nusc/NDS"])
+    assert math.isfinite(module.evaluation_results.metrics["nusc/mAP"]) and math.isfinite(module.evaluation_results.metrics["nusc/NDS"])

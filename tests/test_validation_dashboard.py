@@ -52,7 +52,7 @@ def test_curves_and_hp_metric_reach_tensorboard(tmp_path):
     ap = {key: float(value) for key, value in metric.compute().items()}
     assert ap["AP/vehicle"] == pytest.approx(0.5)
     module = SimpleNamespace(ap_metrics={"all": metric}, headline_level="all",
-                             classes=("background", "vehicle", "pedestrian"), last_metrics=ap)
+                             classes=("background", "vehicle", "pedestrian"), evaluation_results=SimpleNamespace(metrics=ap))
     trainer = SimpleNamespace(sanity_checking=False, world_size=1, is_global_zero=True, loggers=[logger],
                               global_step=7)
     callback = ValidationDashboard()
@@ -80,7 +80,7 @@ def test_nothing_sent_at_the_sanity_check_or_without_an_ap(tmp_path):
     logger.experiment.add_pr_curve_raw = lambda *args, **kwargs: sent.append(args[0])
     logger.log_metrics = lambda metrics, step: sent.append(metrics)
     module = SimpleNamespace(ap_metrics={"all": _metric()}, headline_level="all",
-                             classes=("background", "vehicle", "pedestrian"), last_metrics={"AP/vehicle": math.nan})
+                             classes=("background", "vehicle", "pedestrian"), evaluation_results=SimpleNamespace(metrics={"AP/vehicle": math.nan}))
     trainer = SimpleNamespace(sanity_checking=True, world_size=1, is_global_zero=True, loggers=[logger], global_step=0)
     ValidationDashboard().on_validation_epoch_end(trainer, module)
     trainer.sanity_checking = False

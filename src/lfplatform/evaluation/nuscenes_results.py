@@ -61,7 +61,8 @@ class NuScenesResults(L.Callback):
         summary = evaluate_submission(source.nusc, path, list(pl_module.classes[1:]), source.category_mapping,
                                       self.run_dir)
         values = logged_metrics(summary)
-        pl_module.last_metrics.update(values)
+        if getattr(pl_module, "evaluation_results", None) is not None:  # into metrics_test.json and the table
+            pl_module.evaluation_results.metrics.update(values)
         for logger in trainer.loggers:
             logger.log_metrics({f"test/{key}": value for key, value in values.items()}, step=trainer.global_step)
         aps = ", ".join(f"{k.rsplit('/', 1)[1]} {v:.3f}" for k, v in values.items() if k.startswith("nusc/AP/"))

@@ -102,7 +102,8 @@ class ValidationDashboard(L.Callback):
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         from lightning.pytorch.loggers import TensorBoardLogger
 
-        headline = pl_module.last_metrics.get(f"AP/{pl_module.classes[1]}", math.nan)
+        results = getattr(pl_module, "evaluation_results", None)
+        headline = results.metrics.get(f"AP/{pl_module.classes[1]}", math.nan) if results is not None else math.nan
         if trainer.sanity_checking or not trainer.is_global_zero or not math.isfinite(headline):
             return
         for logger in trainer.loggers:
