@@ -27,11 +27,13 @@ step t = 0..T where the ground truth exists:
   the predicted scales grow with the horizon (about 0.3 m at t = 0 against several metres at 3 s while the
   forecast is still poor), so the late means learn an order of magnitude slower than the t = 0 box, and
   slower still the worse they are: a wide b is the cheap answer to a large error. ``mean_gradient="kl"`` is
-  the paper's divergence as it stands; ``"equalised"`` scales the gradient on the means of step t by
-  b_t / b_0 (per axis, both detached), so that every step's mean is pushed as hard as the t = 0 box's at the
-  same error. The loss value and the gradients on the scales are the paper's either way (the correction
-  term is zero in value), so the fixed points of both the means and the scales are unchanged; only the
-  steps' relative learning rates differ, as with beta-NLL (Seitzer et al., ICLR 2022).
+  the paper's divergence as it stands; ``"equalised"`` adds, for each step t, the KL's gradient scaled by
+  b_t / b_0 - 1 (per axis, both detached) on the motion of steps 1..t only (the increments d_s and the
+  orientation changes), so that every step's motion is pushed as hard as the t = 0 box is at the same error,
+  while the t = 0 box (centre, heading, dims) keeps the paper's gradient: c_t = c_0 + sum_s R d_s, and a 3 s
+  error of a moving car says nothing about where it is now. The loss value and the gradients on the scales
+  are the paper's either way (the added term is zero in value), so the fixed points of means and scales are
+  unchanged; only the relative learning rates differ, as with beta-NLL (Seitzer et al., ICLR 2022).
 """
 
 from __future__ import annotations
