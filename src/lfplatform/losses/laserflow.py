@@ -32,8 +32,8 @@ class LaserFlowLoss(nn.Module):
             foreground pixel count); see :func:`lfplatform.losses.focal.focal_loss`.
         object_weight, object_weight_cap: per-pixel regression weights, see
             :func:`lfplatform.losses.trajectory.trajectory_loss` ("object" is the paper's per-object average).
-        mean_gradient: "kl" (the paper's) or "equalised" (every step's means pushed as hard as the t = 0
-            box's, same loss value), see :mod:`lfplatform.losses.trajectory`.
+        mean_gradient: "kl" (the paper's) or "equalised" (every step's motion pushed as hard as the t = 0 box,
+            same loss value), see :mod:`lfplatform.losses.trajectory`.
 
     The paper's values are ``configs/model/loss/paper.yaml`` (lambda 4, valid, object); the CPU recipe is
     ``configs/model/loss/cpu.yaml``.
