@@ -26,6 +26,12 @@ checkpoint_every_n_steps: null
 # Where runs go: every run gets its own directory <output_root>/<run_name>.
 output_root: outputs
 run_name: ${now:%Y-%m-%d_%H-%M-%S}
+# How the run shows on a W&B dashboard (configs/logger/wandb.yaml reads them; TensorBoard separates runs by
+# directory): `lfplatform study` sets group <study>/<row> (the seeds of one row), tags study:, row:, seed:,
+# stage: and the title <study>/<row>/seed<k>/<stage>. A -m sweep job is titled and tagged by its overrides.
+run_group: null
+run_tags: []
+run_title: null
 # `lfplatform data generate`: output folder. `lfplatform predict`: input (split name `val`/`test`, a data
 # preset's split, or an MCAP file) and output file.
 out: null
@@ -69,6 +75,10 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+    config:
+      override_dirname:
+        # the multirun job's W&B title and tag: what it sweeps, not where it writes
+        exclude_keys: [hydra.run.dir, hydra.sweep.dir, ckpt_path, run_group, run_tags, run_title]
   help:
     app_name: lfplatform
     header: |

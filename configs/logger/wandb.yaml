@@ -5,9 +5,9 @@
 _target_: lightning.pytorch.loggers.WandbLogger
 project: lfplatform
 entity: null
-group: null
-tags: []
+group: ${oc.select:run_group,null}   # `lfplatform study`: <study>/<row>
+tags: ${oc.select:run_tags,[]}     # `lfplatform study`: study:, row:, seed:, stage:
 notes: null
-name: null             # null: the run directory's name
+name: ${oc.select:run_title,null}  # null: a -m sweep job's overrides, else the run directory's name
 mode: auto             # auto | online | offline | disabled
 log_model: false

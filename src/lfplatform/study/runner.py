@@ -194,9 +194,22 @@ def _run_step(arguments: list[str], directory: Path, stage: str, lock: StudyLock
         _add_timing(directory, stage, time.perf_counter() - started)
 
 
+def dashboard_arguments(study: Study, row: Row, seed: int, stage: str) -> list[str]:
+    """Overrides that group and tag a run on the W&B dashboard (configs/logger/wandb.yaml reads them): group
+    <study>/<row> holds a row's seeds, tags study:, row:, seed:, stage: filter them, title
+    <study>/<row>/seed<k>/<stage>. TensorBoard tells the runs apart by their directories."""
+    def quoted(text: str) -> str:
+        return "'" + text.replace("\\", "\\\\").replace("'", "\\'") + "'"
+
+    tags = [f"study:{study.name}", f"row:{row.key}", f"seed:{seed}", f"stage:{stage}"]
+    return [f"run_group={quoted(f'{study.name}/{row.key}')}", f"run_tags=[{','.join(map(quoted, tags))}]",
+            f"run_title={quoted(f'{study.name}/{row.key}/seed{seed}/{stage}')}"]
+
+
 def fit_arguments(study: Study, row: Row, seed: int, root: Path, extra: list[str]) -> list[str]:
     directory = seed_directory(root, row.key, seed) / "fit"
-    arguments = ["fit", *study.common, *row.overrides, *extra, f"seed={seed}", f"hydra.run.dir={directory}"]
+    arguments = ["fit", *study.common, *row.overrides, *extra, f"seed={seed}", f"hydra.run.dir={directory}",
+                 *dashboard_arguments(study, row, seed, "fit")]
     resume = checkpoint_of(root, row, seed)
     if resume.is_file():
         arguments.append(f"ckpt_path={resume}")
@@ -207,7 +220,7 @@ def test_arguments(study: Study, row: Row, seed: int, root: Path, extra: list[st
     directory = seed_directory(root, row.key, seed) / "test"
     trained = study.rows[row.evaluate].overrides if row.evaluate else ()
     return ["test", *study.common, *trained, *row.overrides, *extra, f"seed={seed}", f"hydra.run.dir={directory}",
-            f"ckpt_path={checkpoint_of(root, row, seed)}"]
+            f"ckpt_path={checkpoint_of(root, row, seed)}", *dashboard_arguments(study, row, seed, "test")]
 
 
 def run_study(

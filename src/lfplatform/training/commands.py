@@ -194,11 +194,36 @@ def build_module(cfg: DictConfig, datamodule) -> "LaserFlowModule":
     return module_from_config(config, datamodule)
 
 
+def _hydra_runtime() -> Any:
+    from hydra.core.hydra_config import HydraConfig
+
+    return HydraConfig.get() if HydraConfig.initialized() else None
+
+
+def with_sweep_job_identity(options: dict, hydra_cfg: Any) -> dict:
+    """The WandbLogger ``options`` of a Hydra multirun (``-m``) job titled (when ``name`` is null) and tagged by
+    its override string (``hydra.job.override_dirname``, e.g. ``fusion=early,seed=1``), so that the sweep's
+    jobs are told apart on the dashboard; unchanged outside a multirun."""
+    from hydra.types import RunMode
+
+    if hydra_cfg is None or hydra_cfg.get("mode") != RunMode.MULTIRUN:
+        return options
+    overrides = hydra_cfg.job.get("override_dirname") or ""
+    if not overrides:
+        return options
+    options = dict(options)
+    if options.get("name") is None:
+        options["name"] = overrides
+    options["tags"] = [*(options.get("tags") or []), overrides]
+    return options
+
+
 def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
     """The CSV log every run writes (``<run_dir>/csv/metrics.csv``) plus the ``logger`` config's, if any.
 
     ``cfg.logger`` is a ``_target_`` config (configs/logger/); its ``save_dir`` is ``run_dir``. For a
-    WandbLogger, ``name: null`` is the run directory's name and ``mode: auto`` is ``$WANDB_MODE``, else online
+    WandbLogger, a multirun job is titled and tagged by its overrides (:func:`with_sweep_job_identity`),
+    ``name: null`` is otherwise the run directory's name and ``mode: auto`` is ``$WANDB_MODE``, else online
     when a W&B account is configured and offline otherwise; ``mode: disabled`` adds no logger.
     """
     from hydra.errors import InstantiationException
@@ -221,6 +246,7 @@ def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
             log.info("logger=wandb: wandb is not installed (pip install 'lfplatform[wandb]'); logging to csv only "
                      "(logger=tensorboard for a dashboard without it)")
             return loggers
+        options = with_sweep_job_identity(options, _hydra_runtime())
         if options.get("name") is None:
             options["name"] = run_dir.name
         if options.get("mode", "auto") == "auto":
