@@ -167,11 +167,15 @@ class ImageRecorder:
 
     def __init__(self) -> None:
         self.images: list[tuple[str, np.ndarray, int, list | None]] = []
+        self.metrics: list[tuple[str, object, int | None]] = []
 
     def log_image(self, key, images, step=None, **kwargs):
         captions = kwargs.get("caption", [None] * len(images))
         assert len(captions) == len(images)  # WandbLogger wants one entry per image in every kwarg list
         self.images.extend((key, image, step, caption) for image, caption in zip(images, captions))
+
+    def log_metrics(self, metrics, step=None):
+        self.metrics.extend((key, value, step) for key, value in metrics.items())
 
 
 def validation_inputs():
@@ -289,6 +293,7 @@ def test_dashboard_figures_callback_sends_the_first_batches_and_the_calibration_
     expected = ["val/range_image", "val/bev"] * batches + ["val/calibration"] if batches else []
     expected += (["test/range_image", "test/bev"] * batches + ["test/calibration"]) if batches else []
     assert [key for key, *_ in recorder.images] == expected
+    assert [key for key, *_ in recorder.metrics] == (["val/frame_3d", "test/frame_3d"] if batches else [])
 
 
 def test_dashboard_figures_rejects_a_bad_count():

@@ -3,7 +3,9 @@
 ``lfplatform fit|validate|test`` add :class:`DashboardFigures` with ``evaluation.log_images``: on the first that
 many batches of every validation / test epoch (the sanity check included) the range-image and BEV figures of the
 batch's first frame, and after the epoch the calibration curves, go to every logger that takes images
-(:func:`lfplatform.evaluation.figures.log_validation_figures`, ``log_calibration_figure``).
+(:func:`lfplatform.evaluation.figures.log_validation_figures`, ``log_calibration_figure``); the first batch's
+first frame also goes as a 3D view (points, predicted and true boxes) to W&B and TensorBoard
+(:func:`lfplatform.evaluation.frame_3d.log_frame_3d`).
 """
 
 from __future__ import annotations
@@ -13,10 +15,11 @@ from typing import Any, Mapping
 import lightning as L
 
 from lfplatform.evaluation.figures import log_calibration_figure, log_validation_figures
+from lfplatform.evaluation.frame_3d import log_frame_3d
 
 
 class DashboardFigures(L.Callback):
-    """Range-image, BEV and calibration figures of each validation / test epoch.
+    """Range-image, BEV, 3D-view and calibration figures of each validation / test epoch.
 
     Reads what the module's ``validation_step`` / ``test_step`` return ({"head_output", "detections",
     "targets"}) and, after the epoch, ``pl_module.evaluation_results.calibration``; does nothing with
@@ -35,6 +38,8 @@ class DashboardFigures(L.Callback):
         if batch_idx < self.batches and isinstance(outputs, Mapping):
             log_validation_figures(pl_module, batch, outputs["head_output"], outputs["detections"], outputs["targets"],
                                    stage=stage)
+            if batch_idx == 0:
+                log_frame_3d(pl_module, batch, outputs["detections"], outputs["targets"], stage=stage)
 
     def _calibration_figure(self, pl_module: Any, stage: str) -> None:
         results = getattr(pl_module, "evaluation_results", None)
