@@ -64,7 +64,8 @@ evaluation:
   # Forecast that validate/test score: `model`, or `zero_motion` (the detector's t = 0 boxes held still: a
   # reference that shows how much of the L2 error is motion).
   forecast: model
-  # Validation batches whose images and BEV plots go to the dashboard each validation epoch.
+  # Validation batches whose images and BEV plots go to the dashboard each validation epoch (and, when >= 1,
+  # the first batch's frame as a 3D view: points with predicted and true boxes, W&B Object3D / TensorBoard mesh).
   log_images: 1
 
 hydra:

@@ -2,6 +2,7 @@
 
 - :mod:`lfplatform.evaluation.figures`: range-image, BEV and calibration figures as (H, W, 3) uint8 RGB arrays,
   and the logger plumbing (:func:`log_validation_figures`, :func:`log_calibration_figure`);
+  :mod:`lfplatform.evaluation.frame_3d`: the 3D view of a frame (W&B ``Object3D``, TensorBoard mesh);
   :mod:`lfplatform.evaluation.dashboard_figures`: :class:`DashboardFigures`, the Lightning callback that sends them.
 - :mod:`lfplatform.evaluation.prediction_log`: :func:`write_prediction_log` / :func:`read_prediction_log`.
 - :mod:`lfplatform.evaluation.tables`: :func:`write_results`, :func:`log_results_table`.
