@@ -32,7 +32,8 @@ def test_core_dependencies_and_extras():
 def test_without_wandb_a_run_logs_to_csv(tmp_path, monkeypatch, caplog):
     real_find_spec = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real_find_spec(name, *a))
-    cfg = OmegaConf.create({"logger": {"name": "wandb", "project": "p", "mode": "auto"}})
+    cfg = OmegaConf.create({"logger": {"_target_": "lightning.pytorch.loggers.WandbLogger", "project": "p",
+                                       "mode": "auto"}})
     with caplog.at_level(logging.INFO, logger="lfplatform"):
         loggers = commands.build_loggers(cfg, tmp_path)
     assert [type(logger).__name__ for logger in loggers] == ["CSVLogger"]

@@ -83,7 +83,7 @@ def nearest_point_per_pixel(
     Returns:
         (num_pixels,) int64 index of the winning point, P where no kept point lands.
     """
-    num_points = int(pixel.shape[0])
+    num_points = pixel.shape[0]  # not int(): under torch.export the point count stays symbolic (batch x pixels)
     device = pixel.device
     # Points left out go to one extra slot past the last pixel, which is discarded at the end.
     slot = torch.where(keep, pixel, num_pixels)
