@@ -18,7 +18,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from lfplatform.atomic_files import write_text_atomic
-from lfplatform.errors import CheckpointError, UserError, near_keys
+from lfplatform.errors import CheckpointError, UserError
 from lfplatform.json_values import strict_json
 
 log = logging.getLogger("lfplatform")
@@ -389,53 +389,6 @@ def _checkpoint_fits(checkpoint: Path | None):
 
 # Sections whose added keys are checked elsewhere: Lightning validates the Trainer's keyword arguments, and
 # hydra.utils.instantiate the arguments of the logger and of each callback (an added callback is a new key).
-_OPEN_SECTIONS = ("trainer.", "logger.", "callbacks.")
-
-
-def check_added_keys(overrides: list[str]) -> None:
-    """Refuse ``+key=value`` overrides that add a key nothing reads (``+foo=1``, ``+evaluation.rooi=atg4d``): the
-    key must exist in the config composed without them, or lie in a section that checks its own keys
-    (``trainer``, ``logger``, ``callbacks``); group choices and forced additions (``++key=value``) are not checked.
-    Raises ConfigValueError naming the near matches. Needs a running Hydra app (it composes the config)."""
-    from hydra import compose
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
-    from lfplatform import configs_dir
-
-    groups = {p.name for p in Path(configs_dir()).iterdir() if p.is_dir()}
-    parsed = OverridesParser.create().parse_overrides(list(overrides))
-    added = [o for o in parsed if o.is_add() and not o.is_force_add() and "/" not in o.key_or_group
-             and o.key_or_group not in groups and not o.key_or_group.startswith(("hydra.", *_OPEN_SECTIONS))]
-    if not added:
-        return
-    reference = compose(config_name="lfplatform", overrides=[o.input_line for o in parsed if o not in added])
-    for override in added:
-        key = override.key_or_group
-        if OmegaConf.select(reference, key, default=_ABSENT) is not _ABSENT:
-            continue
-        where, missing, hint = near_keys(reference, key)
-        if not where:
-            raise ConfigValueError(f"{override.input_line}: {_value_part(key, reference)} is a value, not a section; "
-                                   "drop the +")
-        raise ConfigValueError(
-            f"{override.input_line} adds a key that nothing reads: {where} has no '{missing}' ({hint}); "
-            "set an existing key without the + (or ++ to add it anyway)"
-        )
-
-
-_ABSENT = object()
-
-
-def _value_part(key: str, config: DictConfig) -> str:
-    """The longest prefix of ``key`` that names a value (not a section) of ``config``."""
-    parts = key.split(".")
-    for depth in range(len(parts), 0, -1):
-        found = OmegaConf.select(config, ".".join(parts[:depth]), default=_ABSENT)
-        if found is not _ABSENT and not isinstance(found, DictConfig):
-            return ".".join(parts[:depth])
-    return key
-
-
 def _task_overrides() -> list[str]:
     """The command line's overrides of this Hydra job (empty outside a Hydra app)."""
     from hydra.core.hydra_config import HydraConfig
@@ -444,6 +397,9 @@ def _task_overrides() -> list[str]:
 
 
 def run(command: str, cfg: DictConfig) -> None:
+    from lfplatform.training.config_checks import check_added_keys
+    from lfplatform.training.data_commands import export_data, generate_data
+
     if not command.startswith("data "):
         check_added_keys(_task_overrides())
     if command == "data generate":
@@ -496,110 +452,10 @@ def run(command: str, cfg: DictConfig) -> None:
             run(module, datamodule=datamodule, ckpt_path=str(checkpoint), verbose=False, weights_only=True)
         stage = "val" if command == "validate" else "test"
     elif command == "predict":
+        from lfplatform.training.predict_command import predict
+
         return predict(cfg, trainer, module, datamodule, loaded, run_dir)
     else:
         raise ConfigValueError(f"unknown command '{command}'")
     if trainer.is_global_zero:
         report_results(cfg, trainer, module, stage, run_dir)
-
-
-def predict(cfg, trainer, module, datamodule, checkpoint: dict[str, Any] | None, run_dir: Path) -> None:
-    """Detections and forecasts of every frame of ``input`` (a split name or an .mcap log), run sweep by sweep
-    with the streaming predictor (each sweep's features are computed once), written as an MCAP log:
-    foxglove.SceneUpdate markers and machine-readable objects at the input point clouds' timestamps."""
-    from lfplatform.evaluation.prediction_log import write_prediction_log
-    from lfplatform.inference.streaming import predict_sequence
-
-    if checkpoint is None:
-        raise ConfigValueError("predict needs a checkpoint: ckpt_path=PATH or ckpt_path=last")
-    output = Path(cfg.output) if cfg.output else run_dir / "predictions.mcap"
-    if output.suffix != ".mcap":
-        raise ConfigValueError(f"output={output}: predictions are written as MCAP; name the file *.mcap")
-    try:
-        module.load_state_dict(checkpoint["state_dict"])
-    except RuntimeError as exc:  # missing / unexpected keys or shapes: another architecture
-        raise CheckpointError(f"ckpt_path={cfg.ckpt_path}: its weights do not fit the model ({one_line_reason(exc)})") from exc
-    use_cuda = cfg.trainer.accelerator in ("gpu", "cuda", "auto") and torch.cuda.is_available()
-    network = module.network.to("cuda" if use_cuda else "cpu").eval()
-    datamodule.predict_split = str(cfg.input)
-    builder = datamodule.predict_builder()
-    from lfplatform.training.console import ItemProgress
-
-    frames, timestamps, coordinate_frames = [], {}, set()
-    with torch.no_grad(), ItemProgress() as progress:
-        for count, scene in enumerate(datamodule.predict_scenes(), start=1):
-            coordinate_frames.add(scene.frame_id)
-            for frame in predict_sequence(network, scene, builder, module.postprocess_cfg):
-                sweep_index = int(frame["frame_id"].rsplit(":", 1)[1])
-                timestamps[frame["frame_id"]] = float(scene.sweeps[sweep_index].timestamp)
-                frames.append(frame)
-            progress.update(f"predict {datamodule.predict_split}", count, None, f"scenes, {len(frames)} frames")
-    if len(coordinate_frames) > 1:
-        raise ConfigValueError(
-            f"input={cfg.input}: its point clouds lie in several frames ({', '.join(sorted(coordinate_frames))}); "
-            "predict one log (or one sensor's logs) at a time"
-        )
-    # the markers are drawn in the input clouds' frame, at their stamps, so Foxglove places them over the input
-    count = write_prediction_log(
-        output, frames, class_names=module.classes, time_step=module.future_interval, frame_timestamps=timestamps,
-        frame_id=coordinate_frames.pop() if coordinate_frames else "lidar",
-    )
-    print(f"wrote {count} frames of predictions to {output.resolve()}", flush=True)
-
-
-def generate_data(cfg: DictConfig) -> None:
-    from lfplatform.sources.simulator import generate_dataset
-    from lfplatform.data.datamodule import resolve_sensor
-
-    if not cfg.out:
-        raise ConfigValueError("data generate needs an output folder: out=DIR")
-    data_cfg = _container(cfg.data)
-    if data_cfg["source"]["name"] != "simulator":
-        raise ConfigValueError(
-            f"data generate writes simulated datasets; data={data_cfg['source']['name']} is not simulated"
-        )
-    from lfplatform.training.console import ItemProgress
-
-    options = {k: v for k, v in data_cfg["source"].items() if k != "name"}
-    stats: dict[str, int] = {}
-    with ItemProgress() as progress:
-        path = generate_dataset(options, resolve_sensor(data_cfg["sensor"]), Path(cfg.out), stats=stats,
-                                progress=lambda split, done, total: progress.update(f"simulating {split}", done, total,
-                                                                                    "scenes"))
-    if stats["simulated"] == 0:
-        print(f"dataset already complete at {Path(path).resolve()} ({stats['scenes']} scenes); nothing simulated")
-    else:
-        print(f"dataset written to {Path(path).resolve()} ({stats['simulated']} of {stats['scenes']} scenes simulated)")
-
-
-def export_data(cfg: DictConfig) -> None:
-    """``lfplatform data export``: every scene of split ``input`` of the data config's source as an MCAP log
-    ``out/<scene name>.mcap`` (:func:`lfplatform.data.mcap.write_scene`: point clouds, poses, boxes and markers
-    where every sweep is labelled), the input log to open in Foxglove next to ``lfplatform predict``'s output."""
-    import dataclasses
-
-    from lfplatform.data.datamodule import SPLITS
-    from lfplatform.data.mcap import write_scene
-    from lfplatform.training.console import ItemProgress
-
-    if not cfg.out:
-        raise ConfigValueError("data export needs an output folder: out=DIR")
-    split = str(cfg.input)
-    if split not in SPLITS:
-        raise ConfigValueError(f"data export input={split}: name a split of the source ({', '.join(SPLITS)})")
-    source = build_datamodule(cfg).source
-    out = Path(str(cfg.out)).expanduser()
-    out.mkdir(parents=True, exist_ok=True)
-    scene_ids = source.scenes(split)
-    with ItemProgress() as progress:
-        for done, scene_id in enumerate(scene_ids, start=1):
-            scene = source.load(scene_id)
-            if scene.labels is not None and any(labels is None for labels in scene.labels):
-                # the log format labels every sweep or none (nuScenes labels its 2 Hz keyframes only)
-                log.info("scene %s: %d of %d sweeps are labelled; exported without boxes", scene.name,
-                         sum(labels is not None for labels in scene.labels), len(scene.labels))
-                scene = dataclasses.replace(scene, labels=None)
-            write_scene(scene, out / f"{scene.name.replace(os.sep, '_')}.mcap")
-            progress.update(f"exporting {split}", done, len(scene_ids), "scenes")
-    print(f"wrote {len(scene_ids)} scenes of {split} to {out.resolve()} (open them in Foxglove; "
-          "`lfplatform predict input=FILE` writes predictions to show over one)", flush=True)

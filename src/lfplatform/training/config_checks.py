@@ -8,9 +8,12 @@ from __future__ import annotations
 import inspect
 import math
 import numbers
+from pathlib import Path
 from typing import Any, Mapping
 
-from lfplatform.errors import UserError
+from omegaconf import DictConfig, OmegaConf
+
+from lfplatform.errors import UserError, near_keys
 
 OPTIMIZERS = ("adamw", "adam")
 DECAYS = ("cosine", "exponential", "constant")
@@ -112,3 +115,50 @@ def check_run_config(cfg: Mapping[str, Any]) -> None:
     # an invalid forecast layout is the data module's to report
     horizon = float(steps) * float(interval) if valid and steps >= 0 and interval > 0 else math.inf
     check_evaluation(cfg.get("evaluation") or {}, horizon)
+
+
+_OPEN_SECTIONS = ("trainer.", "logger.", "callbacks.")
+
+
+def check_added_keys(overrides: list[str]) -> None:
+    """Refuse ``+key=value`` overrides that add a key nothing reads (``+foo=1``, ``+evaluation.rooi=atg4d``): the
+    key must exist in the config composed without them, or lie in a section that checks its own keys
+    (``trainer``, ``logger``, ``callbacks``); group choices and forced additions (``++key=value``) are not checked.
+    Raises ConfigValueError naming the near matches. Needs a running Hydra app (it composes the config)."""
+    from hydra import compose
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    from lfplatform import configs_dir
+
+    groups = {p.name for p in Path(configs_dir()).iterdir() if p.is_dir()}
+    parsed = OverridesParser.create().parse_overrides(list(overrides))
+    added = [o for o in parsed if o.is_add() and not o.is_force_add() and "/" not in o.key_or_group
+             and o.key_or_group not in groups and not o.key_or_group.startswith(("hydra.", *_OPEN_SECTIONS))]
+    if not added:
+        return
+    reference = compose(config_name="lfplatform", overrides=[o.input_line for o in parsed if o not in added])
+    for override in added:
+        key = override.key_or_group
+        if OmegaConf.select(reference, key, default=_ABSENT) is not _ABSENT:
+            continue
+        where, missing, hint = near_keys(reference, key)
+        if not where:
+            raise ConfigCheckError(f"{override.input_line}: {_value_part(key, reference)} is a value, not a section; "
+                                   "drop the +")
+        raise ConfigCheckError(
+            f"{override.input_line} adds a key that nothing reads: {where} has no '{missing}' ({hint}); "
+            "set an existing key without the + (or ++ to add it anyway)"
+        )
+
+
+_ABSENT = object()
+
+
+def _value_part(key: str, config: DictConfig) -> str:
+    """The longest prefix of ``key`` that names a value (not a section) of ``config``."""
+    parts = key.split(".")
+    for depth in range(len(parts), 0, -1):
+        found = OmegaConf.select(config, ".".join(parts[:depth]), default=_ABSENT)
+        if found is not _ABSENT and not isinstance(found, DictConfig):
+            return ".".join(parts[:depth])
+    return key
