@@ -8,7 +8,6 @@ from torch import nn
 
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.model.fusion import SweepFusion
-from lfplatform.model.warp import warp_to_current_frame
 
 
 class GatedFusion(SweepFusion):
@@ -53,9 +52,7 @@ class GatedFusion(SweepFusion):
         num_previous = previous.shape[0] // b
         if num_previous == 0:
             return current
-        warped, mask = warp_to_current_frame(
-            previous, xyz, valid, sweep_to_current, self.beam_elevations, w, self.elevation_limits
-        )
+        warped, mask = self.warp_previous(previous, xyz, valid, sweep_to_current, w)
         repeated_current = current.unsqueeze(1).expand(-1, num_previous, -1, -1, -1).reshape_as(warped)
         gate = torch.sigmoid(self.gate(torch.cat([repeated_current, warped, mask], dim=1)))
         gated = (gate * warped).reshape(b, -1, h, w)

@@ -147,6 +147,16 @@ class SweepFusion(Fusion):
         """
         return previous
 
+    def warp_previous(
+        self, previous: torch.Tensor, xyz: torch.Tensor, valid: torch.Tensor, sweep_to_current: torch.Tensor,
+        width: int,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The previous sweeps' maps in the current image frame (:func:`warp_to_current_frame` with this fusion's
+        beam table): previous (N, F, H, W) and their geometry -> warped (N, F, H, W), mask (N, 1, H, W)."""
+        return warp_to_current_frame(
+            previous, xyz, valid, sweep_to_current, self.beam_elevations, width, self.elevation_limits
+        )
+
     def warp_and_concatenate(
         self,
         current: torch.Tensor,
@@ -172,9 +182,7 @@ class SweepFusion(Fusion):
         num_previous = previous.shape[0] // b
         if num_previous == 0:
             return current
-        warped, mask = warp_to_current_frame(
-            previous, xyz, valid, sweep_to_current, self.beam_elevations, w, self.elevation_limits
-        )
+        warped, mask = self.warp_previous(previous, xyz, valid, sweep_to_current, w)
         if not is_channels_last(previous):
             per_sweep = torch.cat([warped, mask], dim=1).reshape(b, num_previous * (channels + 1), h, w)
             return torch.cat([current, per_sweep], dim=1)
