@@ -9,6 +9,7 @@ import torch
 
 from conftest import TINY_RUN, run_cli
 from lfplatform.evaluation.prediction_log import read_prediction_log
+from lfplatform.study.curves import read_series
 
 
 def _one_line_error(result) -> str:
@@ -95,12 +96,17 @@ def test_fit_resume_validate_test_predict(tmp_path, dataset_cache):
     assert list((run_dir / "wandb").glob("offline-run-*")), "wandb offline run directory missing"
     assert torch.load(run_dir / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 4
 
-    resumed = run_cli(["fit", *TINY_RUN, "ckpt_path=last", "trainer.max_steps=6", "run_name=second"], tmp_path,
+    before = read_series(run_dir / "csv" / "metrics.csv")
+    # resumed into its own directory, as the study runner resumes a row: the CSV log keeps the first steps' rows
+    resumed = run_cli(["fit", *TINY_RUN, "ckpt_path=last", "trainer.max_steps=6", "run_name=first"], tmp_path,
                       dataset_cache)
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert "resuming from" in resumed.stdout + resumed.stderr
-    second = tmp_path / "outputs" / "second" / "checkpoints" / "last.ckpt"
+    second = run_dir / "checkpoints" / "last.ckpt"
     assert torch.load(second, weights_only=True)["global_step"] == 6
+    after = read_series(run_dir / "csv" / "metrics.csv")
+    assert [point for point in after["train/loss"] if point[0] < 4] == before["train/loss"]
+    assert max(step for step, _ in after["train/loss"]) >= 4
 
     for command, stage in (("validate", "val"), ("test", "test")):
         result = run_cli([command, *TINY_RUN, f"ckpt_path={second}", f"run_name={command}"], tmp_path, dataset_cache)

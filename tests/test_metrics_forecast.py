@@ -118,6 +118,7 @@ def test_frames_split_over_updates_and_missing_classes():
     per_time = [p.replace("l2@{}s/moving_zero_motion", "l2@{}s/zero_motion_moving")
                 .replace("l2@{}s/static_zero_motion", "l2@{}s/zero_motion_static") for p in per_time]
     keys = [p.format(t) for p in per_time for t in (0.0, 1.0, 3.0)] + ["recall", "score_threshold"]
+    keys += [f"box_error/{name}" for name in ("heading_deg", "length", "width")]
     assert set(a) == {f"{c}/{k}" for c in ("vehicle", "pedestrian") for k in keys}
     for key in a:
         assert torch.allclose(a[key], b[key], equal_nan=True), key
@@ -191,3 +192,27 @@ def test_difficulty_level_ignores_sparse_ground_truth():
     assert r["vehicle/l2@3.0s"].item() == pytest.approx((0.1 + 0.3 + 0.4) / 3 * 6, abs=1e-5)
     with pytest.raises(MetricInputError, match="num_points"):
         ForecastL2AtRecall(min_points=6).update([pred], [{k: v for k, v in target.items() if k != "num_points"}])
+
+
+def test_box_errors_of_the_matched_detections():
+    """Heading error modulo a half turn and signed size errors, averaged over the true positives at the operating
+    point only (the false positive and the detection below the threshold do not count)."""
+    pred, target = constructed_case()
+    boxes = pred["boxes"].clone()
+    boxes[0, 4] = math.radians(10.0)
+    boxes[1, 4] = math.pi - math.radians(20.0)  # a half turn from -20 degrees: 20 degrees off, not 160
+    boxes[2, 4] = math.radians(5.0)
+    boxes[0, 2] -= 0.4  # 3.6 m long instead of 4
+    boxes[1, 3] += 0.2
+    boxes[3, 4] = math.radians(30.0)  # score 0.6: below the threshold of recall 0.6
+    boxes[4, 4] = 1.0  # the false positive
+    metric = ForecastL2AtRecall(recall=0.6, iou_threshold=0.3)
+    metric.update([{**pred, "boxes": boxes}], [target])
+    r = metric.compute()
+    assert r["vehicle/box_error/heading_deg"].item() == pytest.approx((10.0 + 20.0 + 5.0) / 3, abs=1e-3)
+    assert r["vehicle/box_error/length"].item() == pytest.approx(-0.4 / 3, abs=1e-5)
+    assert r["vehicle/box_error/width"].item() == pytest.approx(0.2 / 3, abs=1e-5)
+    empty = ForecastL2AtRecall(recall=0.6)
+    empty.update([{**pred, "boxes": pred["boxes"][:0], "scores": pred["scores"][:0], "labels": pred["labels"][:0],
+                   "trajectory": pred["trajectory"][:0]}], [target])
+    assert math.isnan(empty.compute()["vehicle/box_error/heading_deg"].item())

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any, Mapping, Sequence
 
+import math
+
 import torch
 
 from lfplatform.metrics.matching import FrameMatchedMetric, MetricInputError, resolve_classes, resolve_per_class
@@ -106,6 +108,13 @@ class ForecastL2AtRecall(FrameMatchedMetric):
     pairs, and the mean displacement from t = 0 of the prediction and of the ground truth,
     f"{cls}/displacement@{t}s/{subset}_{pred|true}", which shows a forecast stuck at the median (zero for parked
     cars, too short for moving ones).
+
+    The t = 0 boxes of the same true positives give the localisation errors that decide AP at a strict IoU:
+    f"{cls}/box_error/heading_deg" (mean absolute heading error in degrees, modulo 180 since a BEV box is
+    symmetric under a half turn), f"{cls}/box_error/length" and f"{cls}/box_error/width" (mean signed
+    predicted - true size, metres: a negative length says the boxes come out short). The centre error is
+    f"{cls}/l2@0.0s". These are errors of boxes that already match at ``iou_threshold``, so they understate how
+    far off the unmatched detections are.
     """
 
     higher_is_better = False
@@ -147,6 +156,9 @@ class ForecastL2AtRecall(FrameMatchedMetric):
                 "disp_pred": ((horizons,), torch.float32),
                 "disp_true": ((horizons,), torch.float32),
                 "moving": ((), torch.int64),
+                "heading_error": ((), torch.float32),
+                "length_error": ((), torch.float32),
+                "width_error": ((), torch.float32),
             },
             **kwargs,
         )
@@ -180,7 +192,13 @@ class ForecastL2AtRecall(FrameMatchedMetric):
             errors, zero_errors, pred_disp, true_disp = zeros, zeros, zeros, zeros
             valid = torch.zeros(count, index.shape[0], dtype=torch.bool)
             moving = torch.zeros(count, dtype=torch.int64)
+            box_errors = torch.zeros(count, 3)
         else:
+            gt_boxes = target["boxes"][gt_row].to(torch.float64)  # (N, 5)
+            pred_boxes = pred["boxes"].to(torch.float64)
+            heading = torch.remainder(pred_boxes[:, 4] - gt_boxes[:, 4] + math.pi / 2, math.pi) - math.pi / 2
+            box_errors = torch.stack([heading.abs(), pred_boxes[:, 2] - gt_boxes[:, 2], pred_boxes[:, 3] - gt_boxes[:, 3]], 1)
+            box_errors = torch.where(is_tp.unsqueeze(1), box_errors, torch.zeros_like(box_errors))
             gt_trajectory = target["trajectory"][gt_row].to(torch.float64)  # (N, T+1, 2)
             gt_valid = target["valid"][gt_row].bool()
             pred_trajectory = pred["trajectory"].to(torch.float64)
@@ -207,6 +225,9 @@ class ForecastL2AtRecall(FrameMatchedMetric):
             "disp_pred": pred_disp.float(),
             "disp_true": true_disp.float(),
             "moving": moving,
+            "heading_error": box_errors[:, 0].float(),
+            "length_error": box_errors[:, 1].float(),
+            "width_error": box_errors[:, 2].float(),
         }
 
     def compute(self) -> dict[str, torch.Tensor]:
@@ -241,6 +262,11 @@ class ForecastL2AtRecall(FrameMatchedMetric):
                 per_time = _masked_mean(states[f"det_{field}"][mine], mask)
                 for position, time in enumerate(self.times):
                     results[f"{name}/" + pattern.format(time)] = per_time[position]
+            matched = selected & states["det_tp"][mine].bool()
+            for key, field, unit in (("heading_deg", "heading_error", 180.0 / math.pi), ("length", "length_error", 1.0),
+                                     ("width", "width_error", 1.0)):
+                mean_error = _masked_mean(states[f"det_{field}"][mine].unsqueeze(1), matched.unsqueeze(1))[0]
+                results[f"{name}/box_error/{key}"] = mean_error * unit
             results[f"{name}/recall"] = recall
             results[f"{name}/score_threshold"] = threshold
         return results

@@ -5,7 +5,8 @@
 
 
 Panels: LEVEL_1 vehicle AP; L2 at 3 s on moving vehicles against the zero-motion reference on the same pairs;
-predicted vs true 3 s displacement on moving and on static vehicles; corner miscalibration; the classifier's
+predicted vs true 3 s displacement on moving and on static vehicles; the t = 0 box errors of the matched vehicles
+(centre, signed length and width, heading); corner miscalibration; the classifier's
 pixel precision and recall; the gradient norm each loss term sends to the shared layers; and the training loss
 terms. Validation points are where the run validated; ``--json`` writes the same series as numbers. With several
 runs, each panel shows every run's validation series (one colour per run, one line style per metric), so that
@@ -26,6 +27,9 @@ PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("L2 at 3 s on moving vehicles (m)", ("val/vehicle/l2@3.0s/moving", "val/vehicle/l2@3.0s/zero_motion_moving")),
     ("3 s displacement (m)", ("val/vehicle/displacement@3.0s/moving_pred", "val/vehicle/displacement@3.0s/moving_true",
                               "val/vehicle/displacement@3.0s/static_pred")),
+    ("t = 0 box errors of matched vehicles", ("val/vehicle/l2@0.0s", "val/vehicle/box_error/length",
+                                               "val/vehicle/box_error/width")),
+    ("heading error of matched vehicles (deg)", ("val/vehicle/box_error/heading_deg",)),
     ("corner miscalibration", ("val/calibration/miscalibration_along", "val/calibration/miscalibration_cross")),
     ("pixel classifier (p >= 0.5)", ("val/pixels/precision", "val/pixels/recall")),
     ("gradient norm on the shared layers", ("train/grad_norm_shared_cls", "train/grad_norm_shared_reg")),
@@ -60,7 +64,7 @@ def plot_curves(series: dict[str, list[tuple[int, float]]], path: Path, title: s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 4, figsize=(16, 6.5))
+    fig, axes = plt.subplots(2, 5, figsize=(20, 6.5))
     for ax, (panel, names) in zip(axes.flat, PANELS):
         for name in names:
             points = series.get(name, [])

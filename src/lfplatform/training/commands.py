@@ -218,8 +218,9 @@ def with_sweep_job_identity(options: dict, hydra_cfg: Any) -> dict:
     return options
 
 
-def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
-    """The CSV log every run writes (``<run_dir>/csv/metrics.csv``) plus the ``logger`` config's, if any.
+def build_loggers(cfg: DictConfig, run_dir: Path, resume_step: int | None = None) -> list:
+    """The CSV log every run writes (``<run_dir>/csv/metrics.csv``; a fit resumed from a checkpoint of global step
+    ``resume_step`` keeps the file's rows of earlier steps) plus the ``logger`` config's, if any.
 
     ``cfg.logger`` is a ``_target_`` config (configs/logger/); its ``save_dir`` is ``run_dir``. For a
     WandbLogger, a multirun job is titled and tagged by its overrides (:func:`with_sweep_job_identity`),
@@ -228,9 +229,11 @@ def build_loggers(cfg: DictConfig, run_dir: Path) -> list:
     """
     from hydra.errors import InstantiationException
     from hydra.utils import get_class, instantiate
-    from lightning.pytorch.loggers import CSVLogger, WandbLogger
+    from lightning.pytorch.loggers import WandbLogger
 
-    loggers: list = [CSVLogger(save_dir=str(run_dir), name="csv", version="")]
+    from lfplatform.training.csv_log import ResumableCSVLogger
+
+    loggers: list = [ResumableCSVLogger(save_dir=str(run_dir), name="csv", version="", resume_step=resume_step)]
     options = _container(cfg.get("logger")) or {}
     if not options:
         return loggers
@@ -305,7 +308,7 @@ _TRAINER_COUNTS = {"max_steps", "min_steps", "max_epochs", "min_epochs", "log_ev
                    "num_sanity_val_steps", "check_val_every_n_epoch", "num_nodes"}
 
 
-def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
+def build_trainer(cfg: DictConfig, run_dir: Path, command: str, resume_step: int | None = None) -> L.Trainer:
 
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
@@ -344,7 +347,7 @@ def build_trainer(cfg: DictConfig, run_dir: Path, command: str) -> L.Trainer:
     try:
         return L.Trainer(
             default_root_dir=str(run_dir),
-            logger=build_loggers(cfg, run_dir),
+            logger=build_loggers(cfg, run_dir, resume_step),
             callbacks=callbacks,
             enable_model_summary=False,
             **trainer_kwargs,
@@ -429,7 +432,8 @@ def run(command: str, cfg: DictConfig) -> None:
     check_run_config(OmegaConf.to_container(cfg, resolve=True))  # values read only at the first step / validation
     datamodule = build_datamodule(cfg)
     module = build_module(cfg, datamodule)
-    trainer = build_trainer(cfg, run_dir, command)
+    resume_step = int(loaded.get("global_step", 0)) if command == "fit" and loaded is not None else None
+    trainer = build_trainer(cfg, run_dir, command, resume_step)
 
     if command == "fit":
         if checkpoint is not None:
