@@ -1,0 +1,222 @@
+"""Where a detector's AP at a strict IoU goes: found but misplaced, or not found, and for which objects.
+
+    python -m lfplatform.evaluation.localisation CKPT [--split val] [--bandwidths 0.5,1,1.5,2] [--json F]
+
+For one class and difficulty level (LEVEL_1: more than 5 points by default), over a split's frames:
+
+- AP at IoU 0.3 / 0.5 / 0.7 with the reachable recall at each (the share of objects that have any detection at
+  that IoU: an upper bound on AP however the detections are ranked);
+- for every object, its best detection (highest IoU, not the matched one) and that detection's errors: centre
+  distance, heading modulo 180 degrees, signed length and width;
+- the same, binned by LiDAR points in the box at t = 0, which separates sparse far objects from dense near ones;
+- optionally AP at 0.7 for other mean-shift bandwidths (the decoder's one free length), the network run once.
+
+It reads the checkpoint with ``weights_only=True`` and the split of the checkpoint's own data config.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+
+from lfplatform.geometry.iou import bev_iou
+from lfplatform.metrics.ap import BEVAveragePrecision
+
+IOU_THRESHOLDS = (0.3, 0.5, 0.7)
+POINT_BINS = (6, 30, 100, 300)
+
+
+def best_detection_errors(
+    detections: Sequence[dict[str, torch.Tensor]], targets: Sequence[dict[str, torch.Tensor]], label: int, min_points: int
+) -> dict[str, torch.Tensor]:
+    """Each kept object's best detection of the same label, over all frames.
+
+    Args:
+        detections: per frame boxes (N, 5) (x, y, l, w, yaw), labels (N,).
+        targets: per frame boxes (M, 5), labels (M,), num_points (M,) points in the box at t = 0.
+        label: the class label id to look at.
+        min_points: objects with fewer points are left out.
+
+    Returns:
+        (K,) float64 tensors over the K kept objects: iou (0 without any detection), centre (m), heading (radians,
+        modulo pi, in [0, pi/2]), length and width (predicted - true, m; NaN without a detection), points, range (m).
+    """
+    rows: list[torch.Tensor] = []
+    for detection, target in zip(detections, targets):
+        keep = (target["labels"] == label) & (target["num_points"] >= min_points)
+        truth = target["boxes"][keep].to(torch.float64)
+        if truth.shape[0] == 0:
+            continue
+        boxes = detection["boxes"][detection["labels"] == label].to(torch.float64)
+        row = torch.full((truth.shape[0], 7), math.nan, dtype=torch.float64)
+        row[:, 0] = 0.0
+        row[:, 5] = target["num_points"][keep].to(torch.float64)
+        row[:, 6] = torch.linalg.vector_norm(truth[:, :2], dim=1)
+        if boxes.shape[0]:
+            iou = bev_iou(boxes, truth)  # (N, M)
+            best_iou, best = iou.max(dim=0)
+            found = best_iou > 0
+            nearest = boxes[best]
+            heading = torch.remainder(nearest[:, 4] - truth[:, 4] + math.pi / 2, math.pi) - math.pi / 2
+            errors = torch.stack([
+                best_iou, torch.linalg.vector_norm(nearest[:, :2] - truth[:, :2], dim=1), heading.abs(),
+                nearest[:, 2] - truth[:, 2], nearest[:, 3] - truth[:, 3],
+            ], dim=1)  # fmt: skip
+            row[found, :5] = errors[found]
+        rows.append(row)
+    table = torch.cat(rows) if rows else torch.zeros(0, 7, dtype=torch.float64)
+    names = ("iou", "centre", "heading", "length", "width", "points", "range")
+    return {name: table[:, column] for column, name in enumerate(names)}
+
+
+def _median(values: torch.Tensor) -> float:
+    finite = values[torch.isfinite(values)]
+    return float(finite.median()) if finite.numel() else math.nan
+
+
+def summarise(errors: dict[str, torch.Tensor], bins: Sequence[int] = POINT_BINS) -> list[dict[str, float]]:
+    """Rows of the report per point bin [bins[i], bins[i+1]) (the last one open), then one for all objects."""
+    edges = [*bins, math.inf]
+    groups = [(f"{lo}-{hi - 1}" if hi != math.inf else f"{lo}+", (errors["points"] >= lo) & (errors["points"] < hi))
+              for lo, hi in zip(edges[:-1], edges[1:])]
+    groups.append(("all", torch.ones_like(errors["iou"], dtype=torch.bool)))
+    rows = []
+    for name, mine in groups:
+        if not bool(mine.any()):
+            continue
+        iou = errors["iou"][mine]
+        rows.append({
+            "points": name, "objects": int(mine.sum()), "median_range": _median(errors["range"][mine]),
+            "median_best_iou": _median(iou), "share_iou_0.5": float((iou >= 0.5).double().mean()),
+            "share_iou_0.7": float((iou >= 0.7).double().mean()), "median_centre": _median(errors["centre"][mine]),
+            "median_heading_deg": math.degrees(_median(errors["heading"][mine])),
+            "median_length": _median(errors["length"][mine]), "median_width": _median(errors["width"][mine]),
+        })  # fmt: skip
+    return rows
+
+
+def average_precisions(
+    detections: Sequence[dict[str, torch.Tensor]], targets: Sequence[dict[str, torch.Tensor]], class_name: str,
+    classes: Sequence[str], min_points: int, thresholds: Sequence[float] = IOU_THRESHOLDS,
+) -> dict[float, float]:
+    """The platform's AP (BEVAveragePrecision, same level convention) of one class at each IoU threshold."""
+    result = {}
+    for threshold in thresholds:
+        metric = BEVAveragePrecision(iou_threshold=float(threshold), classes=classes, min_points=min_points)
+        metric.update(list(detections), list(targets))
+        result[float(threshold)] = float(metric.compute()[f"AP/{class_name}"])
+    return result
+
+
+def format_report(report: dict[str, Any]) -> str:
+    lines = [f"{report['checkpoint']} (step {report['step']}), {report['split']} split, {report['frames']} frames, "
+             f"{report['class']} with >= {report['min_points']} points"]
+    lines.append("IoU  AP %  reachable recall")
+    for threshold, ap in report["ap"].items():
+        lines.append(f"{float(threshold):.1f}  {100 * ap:5.1f}  {report['reachable_recall'][threshold]:.2f}")
+    header = ("points", "objects", "median_range", "median_best_iou", "share_iou_0.5", "share_iou_0.7",
+              "median_centre", "median_heading_deg", "median_length", "median_width")
+    lines.append("best detection of each object, medians (centre, length, width in m):")
+    lines.append(" ".join(f"{name:>13}" for name in header))
+    for row in report["bins"]:
+        lines.append(" ".join(f"{row[name]:>13}" if isinstance(row[name], (int, str)) else f"{row[name]:13.3f}"
+                              for name in header))
+    if report.get("bandwidths"):
+        lines.append("mean-shift bandwidth (m) -> AP at 0.7 %: " + ", ".join(
+            f"{bandwidth}: {100 * ap:.1f}" for bandwidth, ap in report["bandwidths"].items()))
+    return "\n".join(lines)
+
+
+def localisation_report(
+    checkpoint: Path, split: str = "val", class_name: str = "vehicle", min_points: int = 6,
+    bandwidths: Sequence[float] = (),
+) -> dict[str, Any]:
+    """Run a checkpoint over a split of its own data config and report where its AP goes (see the module doc)."""
+    from lfplatform.data.datamodule import LaserFlowDataModule
+    from lfplatform.errors import UserError
+    from lfplatform.training.commands import load_checkpoint
+    from lfplatform.training.restore import module_from_checkpoint
+
+    module = module_from_checkpoint(checkpoint)
+    stored = load_checkpoint(checkpoint)
+    classes = list(module.classes[1:])
+    if class_name not in classes:
+        raise UserError(f"--class {class_name}: the checkpoint's head has {', '.join(classes)}; pick one of them")
+    label = classes.index(class_name) + 1
+    datamodule = LaserFlowDataModule.from_config(stored["hyper_parameters"]["config"]["data"])
+    if split not in ("val", "test"):
+        raise UserError(f"--split {split}: use val (for choosing anything) or test")
+    datamodule.setup("validate" if split == "val" else "test")
+    loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
+    outputs, targets = [], []
+    with torch.no_grad():
+        for batch in loader:
+            outputs.append((module.network(batch), batch))
+            targets += module.frame_targets(batch)
+    detections = [frame for out, batch in outputs for frame in module.detect(out, batch)]
+    errors = best_detection_errors(detections, targets, label, min_points)
+    ap = average_precisions(detections, targets, class_name, classes, min_points)
+    report = {
+        "checkpoint": str(checkpoint), "step": int(stored.get("global_step", -1)), "split": split,
+        "frames": len(targets), "class": class_name, "min_points": min_points, "ap": ap,
+        "reachable_recall": {t: float((errors["iou"] >= t).double().mean()) if errors["iou"].numel() else math.nan
+                             for t in ap},
+        "bins": summarise(errors), "decoder": dict(module.postprocess_cfg),
+    }  # fmt: skip
+    if bandwidths:
+        chosen = dict(module.postprocess_cfg)
+        report["bandwidths"] = {}
+        for bandwidth in bandwidths:
+            module.postprocess_cfg.update(bandwidth=float(bandwidth))
+            swept = [frame for out, batch in outputs for frame in module.detect(out, batch)]
+            report["bandwidths"][float(bandwidth)] = average_precisions(
+                swept, targets, class_name, classes, min_points, thresholds=(0.7,))[0.7]
+        module.postprocess_cfg.update(chosen)
+    return report
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from lfplatform.errors import UserError
+
+    parser = argparse.ArgumentParser(prog="python -m lfplatform.evaluation.localisation",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("checkpoint", type=Path, help="a checkpoint that lfplatform fit wrote")
+    parser.add_argument("--split", default="val", choices=("val", "test"), help="val (default) or test")
+    parser.add_argument("--class", dest="class_name", default="vehicle", help="class name of the head (vehicle)")
+    parser.add_argument("--min-points", type=int, default=6, help="fewest points in the box at t = 0 (6: LEVEL_1)")
+    parser.add_argument("--bandwidths", default="", help="comma-separated mean-shift bandwidths (m) to compare")
+    parser.add_argument("--json", type=Path, help="also write the report as JSON")
+    parser.add_argument("--verbose", action="store_true", help="tracebacks on errors")
+    args = parser.parse_args(argv)
+    try:
+        bandwidths = [float(b) for b in args.bandwidths.split(",") if b.strip()]
+        if any(not b > 0 for b in bandwidths):
+            raise ValueError
+    except ValueError:
+        parser.error(f"--bandwidths {args.bandwidths}: give positive metres separated by commas, e.g. 0.5,1,1.5")
+    if args.min_points < 0:
+        parser.error(f"--min-points {args.min_points}: give a point count >= 0")
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    try:
+        report = localisation_report(args.checkpoint, args.split, args.class_name, args.min_points, bandwidths)
+    except UserError as err:
+        if args.verbose:
+            raise
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(format_report(report))
+    if args.json:
+        from lfplatform.json_values import strict_json
+
+        args.json.write_text(strict_json(report, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,76 @@
+"""The localisation report: each object's best detection and its errors, against constructed frames."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from lfplatform.evaluation.localisation import best_detection_errors, localisation_report, main, summarise
+
+
+def frame():
+    """Three cars: one detected 0.5 m ahead, 10 degrees off and 0.4 m short; one with a detection turned a half
+    turn (same box); one far away with no detection. A pedestrian detection on top of car 3 is of another label."""
+    targets = {
+        "boxes": torch.tensor([[10.0, 0.0, 4.5, 1.9, 0.0], [0.0, 20.0, 4.5, 1.9, 0.3], [50.0, 0.0, 4.5, 1.9, 0.0],
+                               [0.0, -8.0, 4.0, 1.8, 0.0]]),
+        "labels": torch.tensor([1, 1, 1, 1]),
+        "num_points": torch.tensor([400, 50, 8, 3]),  # the last is below LEVEL_1
+    }
+    detections = {
+        "boxes": torch.tensor([[10.5, 0.0, 4.1, 1.9, math.radians(10.0)], [0.0, 20.0, 4.5, 1.9, 0.3 + math.pi],
+                               [50.0, 0.0, 4.5, 1.9, 0.0], [0.0, -8.0, 4.0, 1.8, 0.0]]),
+        "labels": torch.tensor([1, 1, 2, 1]),
+        "scores": torch.tensor([0.9, 0.8, 0.7, 0.6]),
+    }
+    return detections, targets
+
+
+def test_best_detection_errors_per_object():
+    detections, targets = frame()
+    errors = best_detection_errors([detections], [targets], label=1, min_points=6)
+    assert errors["points"].tolist() == [400, 50, 8]  # the 3-point car is left out
+    assert errors["centre"][0].item() == pytest.approx(0.5)
+    assert math.degrees(errors["heading"][0].item()) == pytest.approx(10.0, abs=1e-6)
+    assert errors["length"][0].item() == pytest.approx(-0.4) and errors["width"][0].item() == pytest.approx(0.0)
+    assert errors["iou"][1].item() == pytest.approx(1.0) and errors["heading"][1].item() == pytest.approx(0.0, abs=1e-6)
+    assert errors["iou"][2].item() == 0.0 and math.isnan(errors["centre"][2].item())  # only a pedestrian there
+    assert 0.6 < errors["iou"][0].item() < 0.8
+    assert errors["range"][2].item() == pytest.approx(50.0)
+
+
+def test_summary_bins_by_points():
+    detections, targets = frame()
+    rows = {row["points"]: row for row in summarise(best_detection_errors([detections], [targets], 1, 6))}
+    assert set(rows) == {"6-29", "30-99", "300+", "all"}  # no object with 100-299 points: no row
+    assert rows["300+"]["objects"] == 1 and rows["300+"]["median_centre"] == pytest.approx(0.5)
+    assert rows["all"]["objects"] == 3
+    assert rows["all"]["share_iou_0.7"] == pytest.approx(1 / 3)  # only the half-turned one reaches 0.7
+    assert rows["6-29"]["share_iou_0.5"] == 0.0 and math.isnan(rows["6-29"]["median_heading_deg"])
+
+
+def test_report_of_a_trained_checkpoint(trained_checkpoint, tmp_path, capsys):
+    path, module, _ = trained_checkpoint
+    report = localisation_report(path, bandwidths=(1.0, 2.0))
+    assert report["step"] == 2 and report["frames"] > 0 and set(report["ap"]) == {0.3, 0.5, 0.7}
+    for threshold, ap in report["ap"].items():
+        assert 0.0 <= ap <= report["reachable_recall"][threshold] + 1e-9  # AP cannot beat the reachable recall
+    assert report["ap"][0.3] >= report["ap"][0.5] >= report["ap"][0.7]
+    assert set(report["bandwidths"]) == {1.0, 2.0}
+    out = tmp_path / "report.json"
+    assert main([str(path), "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["class"] == "vehicle"
+    assert "reachable recall" in capsys.readouterr().out
+
+
+def test_bad_arguments_get_one_line_errors(tmp_path, trained_checkpoint, capsys):
+    assert main([str(tmp_path / "missing.ckpt")]) == 2
+    assert "no such checkpoint" in capsys.readouterr().err
+    assert main([str(trained_checkpoint[0]), "--class", "pedestrian"]) == 2
+    assert "pick one of them" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(trained_checkpoint[0]), "--bandwidths", "1,-2"])
+    assert exit_info.value.code == 2
