@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import pytest
 import torch
@@ -52,11 +53,21 @@ def test_channels_last_forward_and_gradients_match_nchw(fusion):
     assert memory_format_of(nhwc) == torch.channels_last
     out_ref, out_nhwc = reference(batch), nhwc(batch)
     assert _max_difference(out_ref, out_nhwc) < 1e-4
+    # Gradients in float64: in float32 the two layouts sum in different orders, and a pre-activation that rounds
+    # to the other side of a ReLU's kink flips that element's gradient, which BatchNorm's backward spreads over
+    # its channel (one such flip moved this small network's gradients by 12 % with one thread).
+    reference, nhwc = reference.double(), nhwc.double()
+    batch = dataclasses.replace(batch, **{
+        name: value.double() for name, value in vars(batch).items()
+        if isinstance(value, torch.Tensor) and value.is_floating_point()
+    })  # fmt: skip
+    out_ref, out_nhwc = reference(batch), nhwc(batch)
+    assert memory_format_of(nhwc) == torch.channels_last
     (out_ref.logits.square().sum() + out_ref.displacement.sum()).backward()
     (out_nhwc.logits.square().sum() + out_nhwc.displacement.sum()).backward()
     for (name, p_ref), p_nhwc in zip(reference.named_parameters(), nhwc.parameters()):
-        scale = float(p_ref.grad.abs().max()) + 1e-6
-        assert float((p_ref.grad - p_nhwc.grad).abs().max()) <= 3e-4 * scale + 1e-5, name  # float32 sums, other order
+        scale = float(p_ref.grad.abs().max()) + 1e-12
+        assert float((p_ref.grad - p_nhwc.grad).abs().max()) <= 1e-9 * scale, name
     # the parameters are the same values, only stored NHWC: a checkpoint of one loads into the other
     reference.load_state_dict(nhwc.state_dict())
 
