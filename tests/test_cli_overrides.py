@@ -30,11 +30,11 @@ def test_any_trainer_argument_is_set_or_added():
 
 def test_loggers_from_target_configs(tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
-    assert [type(x).__name__ for x in build_loggers(OmegaConf.create({"logger": None}), tmp_path)] == ["CSVLogger"]
+    assert [type(x).__name__ for x in build_loggers(OmegaConf.create({"logger": None}), tmp_path)] == ["ResumableCSVLogger"]
     tensorboard = OmegaConf.create(
         {"logger": {"_target_": "lightning.pytorch.loggers.TensorBoardLogger", "name": "tensorboard", "version": ""}})
     loggers = build_loggers(tensorboard, tmp_path)
-    assert [type(x).__name__ for x in loggers] == ["CSVLogger", "TensorBoardLogger"]
+    assert [type(x).__name__ for x in loggers] == ["ResumableCSVLogger", "TensorBoardLogger"]
     assert Path(loggers[1].log_dir) == tmp_path / "tensorboard"
     disabled = {"logger": {"_target_": "lightning.pytorch.loggers.WandbLogger", "mode": "disabled"}}
     assert len(build_loggers(OmegaConf.create(disabled), tmp_path)) == 1

@@ -36,5 +36,5 @@ def test_without_wandb_a_run_logs_to_csv(tmp_path, monkeypatch, caplog):
                                        "mode": "auto"}})
     with caplog.at_level(logging.INFO, logger="lfplatform"):
         loggers = commands.build_loggers(cfg, tmp_path)
-    assert [type(logger).__name__ for logger in loggers] == ["CSVLogger"]
+    assert [type(logger).__name__ for logger in loggers] == ["ResumableCSVLogger"]
     assert "pip install 'lfplatform[wandb]'" in caplog.text
