@@ -151,6 +151,8 @@ CONFIG_CASES = [
     ("model.postprocess.score_threshold=abc", [*FIT, "model.postprocess.score_threshold=abc"], ["model.postprocess.score_threshold must be a number"]),
     ("model.postprocess.nms_iou=5", [*FIT, "model.postprocess.nms_iou=5"], ["model.postprocess.nms_iou must lie in [0, 1], got 5"]),
     ("model.postprocess.max_objects=0", [*FIT, "model.postprocess.max_objects=0"], ["model.postprocess.max_objects must lie in [1, inf)"]),
+    ("model.postprocess.score=best", [*FIT, "model.postprocess.score=best"], ["model.postprocess.score=best: use auto", "probability or localised"]),
+    ("model.postprocess.localisation_tolerance=0", [*FIT, "model.postprocess.localisation_tolerance=0"], ["model.postprocess.localisation_tolerance must lie in (0, inf)"]),
     ("evaluation.forecast_times=abc", [*FIT, "evaluation.forecast_times=abc"], ["evaluation.forecast_times must be a non-empty list"]),
     ("evaluation.forecast_times=[9.0]", [*FIT, "evaluation.forecast_times=[9.0]"], ["9 s, beyond the 3 s the model forecasts"]),
     ("evaluation.ap_iou.vehicle=2", [*FIT, "evaluation.ap_iou.vehicle=2"], ["evaluation.ap_iou.vehicle must lie in (0, 1], got 2"]),

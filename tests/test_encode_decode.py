@@ -203,3 +203,30 @@ def test_batched_nms_keeps_groups_apart():
         rotated_nms(boxes, scores, 1.5)
     with pytest.raises(NmsInputError, match="scores"):
         rotated_nms(boxes, scores[:2], 0.5)
+
+
+def test_localised_score_ranks_tight_clusters_first():
+    """Two objects, one pixel each, equally probable: the localised score is p (1 - e^(-r/b^x)) (1 - e^(-r/b^y))
+    of each cluster's t = 0 scales, so the tightly placed one ranks first; probability keeps the given order."""
+    logits = torch.zeros(1, 2, 1, 2)
+    logits[0, 1] = torch.tensor([3.0, 2.9])  # the first is the more probable
+    xyz = torch.tensor([[[[10.0, 0.0, 0.0], [0.0, 20.0, 0.0]]]])
+    rotation = torch.zeros(1, 1, 2, 1, 2)
+    rotation[:, :, 0] = 1.0
+    log_scale = torch.zeros(1, 1, 2, 1, 2)
+    log_scale[0, 0, :, 0, 0] = torch.log(torch.tensor([1.5, 0.8]))  # the first is placed loosely
+    log_scale[0, 0, :, 0, 1] = torch.log(torch.tensor([0.2, 0.3]))
+    log_dims = torch.log(torch.tensor([4.0, 2.0])).view(1, 2, 1, 1).expand(1, 2, 1, 2).clone()
+    head = HeadOutput(logits, log_dims, torch.zeros(1, 1, 2, 1, 2), rotation, log_scale)
+    valid = torch.ones(1, 1, 2, dtype=torch.bool)
+    (by_probability,) = detect_objects(head, xyz, valid, score_threshold=0.5)
+    (localised,) = detect_objects(head, xyz, valid, score_threshold=0.5, score="localised", localisation_tolerance=0.25)
+    assert by_probability["boxes"][:, 0].tolist() == pytest.approx([10.0, 0.0])
+    assert localised["boxes"][:, 0].tolist() == pytest.approx([0.0, 10.0], abs=1e-6)
+    p = torch.sigmoid(torch.tensor([2.9, 3.0]))
+    within = (1 - torch.exp(-0.25 / torch.tensor([[0.2, 0.3], [1.5, 0.8]]))).prod(dim=1)
+    torch.testing.assert_close(localised["scores"], p * within)
+    assert bool((localised["scores"] <= by_probability["scores"].flip(0)).all())  # a probability, below p
+    for bad, match in (({"score": "best"}, "score must be one of"), ({"localisation_tolerance": 0.0}, "> 0 metres")):
+        with pytest.raises(DetectionInputError, match=match):
+            detect_objects(head, xyz, valid, **bad)

@@ -54,12 +54,14 @@ def test_summary_bins_by_points():
 
 def test_report_of_a_trained_checkpoint(trained_checkpoint, tmp_path, capsys):
     path, module, _ = trained_checkpoint
-    report = localisation_report(path, bandwidths=(1.0, 2.0))
+    report = localisation_report(path, bandwidths=(1.0, 2.0), scores=("probability", "localised"))
     assert report["step"] == 2 and report["frames"] > 0 and set(report["ap"]) == {0.3, 0.5, 0.7}
     for threshold, ap in report["ap"].items():
         assert 0.0 <= ap <= report["reachable_recall"][threshold] + 1e-9  # AP cannot beat the reachable recall
     assert report["ap"][0.3] >= report["ap"][0.5] >= report["ap"][0.7]
-    assert set(report["bandwidths"]) == {1.0, 2.0}
+    assert [(v["bandwidth"], v["score"]) for v in report["variants"]] == [
+        (1.0, "probability"), (1.0, "localised"), (2.0, "probability"), (2.0, "localised")]
+    assert module.postprocess_cfg["score"] == "localised"  # auto, with the uncertainty trained
     out = tmp_path / "report.json"
     assert main([str(path), "--json", str(out)]) == 0
     assert json.loads(out.read_text())["class"] == "vehicle"
@@ -74,3 +76,23 @@ def test_bad_arguments_get_one_line_errors(tmp_path, trained_checkpoint, capsys)
     with pytest.raises(SystemExit) as exit_info:
         main([str(trained_checkpoint[0]), "--bandwidths", "1,-2"])
     assert exit_info.value.code == 2
+    with pytest.raises(SystemExit):
+        main([str(trained_checkpoint[0]), "--scores", "probability,best"])
+    assert "unknown best" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("overrides, expected", [
+    ([], "localised"),  # auto, the uncertainty trained
+    (["model.loss.uncertainty=false"], "probability"),  # No Uncertainty: no scales to rank by
+    (["model=paper"], "probability"),  # the paper's ranking
+    (["model.postprocess.score=probability"], "probability"),
+])
+def test_the_ranking_score_follows_the_loss(overrides, expected):
+    from omegaconf import OmegaConf
+
+    from lfplatform.bench.configs import compose_config
+    from lfplatform.training.restore import layout_from_config, module_from_config
+
+    config = OmegaConf.to_container(compose_config(overrides), resolve=True)
+    module = module_from_config(config, layout_from_config(config["data"]))
+    assert module.postprocess_cfg["score"] == expected

@@ -17,3 +17,5 @@ scheduler:
   decay: exponential
   gamma: 0.99
   decay_every: 1500
+postprocess:
+  score: probability   # the paper's ranking: mean class probability (model=small: auto)

@@ -22,3 +22,9 @@ postprocess:
   bandwidth: 1.0
   nms_iou: 0.3
   max_objects: 200
+  # Ranking of the objects (NMS, AP, the forecast's recall point): probability = mean class probability (the
+  # paper's); localised = times the predicted probability that the t = 0 corners lie within
+  # localisation_tolerance metres along and across track; auto = localised when the loss trains the
+  # uncertainty (model.loss.uncertainty=true), else probability. docs/results.md, "Ranking by the uncertainty".
+  score: auto
+  localisation_tolerance: 0.2

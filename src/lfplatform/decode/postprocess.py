@@ -8,6 +8,14 @@ Fusing the points of one cluster (sums over its points i, separately at every st
     b_t   = sum_i w_it b_it / sum_i w_it                      along/cross-track scales
     (l, w) = sum_i w_i0 (l_i, w_i) / sum_i w_i0               dimensions, with the t = 0 weights
     score = mean_i p_i                                        mean class probability of the cluster's points
+            (score="probability", the paper's), or
+    score = mean_i p_i (1 - exp(-r / b^x_0)) (1 - exp(-r / b^y_0))    (score="localised")
+
+``localised`` multiplies the class probability by the probability, under the cluster's own predicted t = 0
+Laplace distribution, that its corners lie within r = ``localisation_tolerance`` metres of the truth along and
+across track: among equally confident clusters, those the network places tightly rank first. At a strict IoU
+that ranking is most of the AP (on the CPU benchmark it doubled AP at 0.7, docs/results.md). It needs scales
+the loss has trained: a model trained without uncertainty keeps ``probability``.
 
 The doubled-angle mean is only defined up to a half turn (points of one object may decode headings that
 differ by pi). The heading at t = 0 takes the half turn that agrees with the weighted vote of the points'
@@ -31,9 +39,12 @@ class DetectionInputError(ValueError):
     """Head outputs, points or parameters of detect_objects that do not fit together."""
 
 
+SCORES = ("probability", "localised")
+
+
 def _check_inputs(
     head: HeadOutput, xyz: torch.Tensor, valid: torch.Tensor, score_threshold: float, bandwidth: float,
-    nms_iou: float, max_objects: int,
+    nms_iou: float, max_objects: int, score: str, localisation_tolerance: float,
 ) -> None:
     if head.logits.dim() != 4 or head.logits.shape[1] < 2:
         raise DetectionInputError(
@@ -63,6 +74,10 @@ def _check_inputs(
         raise DetectionInputError(f"nms_iou must lie in [0, 1], got {nms_iou}")
     if max_objects < 0:
         raise DetectionInputError(f"max_objects must be >= 0, got {max_objects}")
+    if score not in SCORES:
+        raise DetectionInputError(f"score must be one of {', '.join(SCORES)}, got {score!r}")
+    if not localisation_tolerance > 0:
+        raise DetectionInputError(f"localisation_tolerance must be > 0 metres, got {localisation_tolerance}")
 
 
 def _segment_sum(values: torch.Tensor, segment: torch.Tensor, count: int) -> torch.Tensor:
@@ -92,6 +107,8 @@ def detect_objects(
     bandwidth: float = 1.0,
     nms_iou: float = 0.5,
     max_objects: int = 200,
+    score: str = "probability",
+    localisation_tolerance: float = 0.2,
 ) -> list[dict[str, torch.Tensor]]:
     """Objects of every frame of the batch (inference only: runs without autograd).
 
@@ -103,13 +120,16 @@ def detect_objects(
         bandwidth: mean-shift bandwidth (metres) on the predicted t = 0 centres.
         nms_iou: rotated-NMS IoU threshold, applied per class label.
         max_objects: at most this many objects per frame, highest scores first.
+        score: ``probability`` (mean class probability) or ``localised`` (times the probability that the t = 0
+            corners lie within ``localisation_tolerance`` metres along and across track; see the module doc).
+        localisation_tolerance: r of the ``localised`` score, metres (> 0).
 
     Returns:
         B dicts, each with N objects in descending score order: boxes (N, 5) (x, y, l, w, yaw) at t = 0,
         scores (N,), labels (N,) int64 in [1, C), trajectory (N, T+1, 2), yaw (N, T+1), scale (N, T+1, 2),
         dims (N, 2).
     """
-    _check_inputs(head, xyz, valid, score_threshold, bandwidth, nms_iou, max_objects)
+    _check_inputs(head, xyz, valid, score_threshold, bandwidth, nms_iou, max_objects, score, localisation_tolerance)
     batch, num_classes = head.logits.shape[:2]
     steps = head.displacement.shape[1]
     dtype, device = head.log_dims.dtype, head.logits.device
@@ -160,7 +180,10 @@ def detect_objects(
     yaw = torch.remainder(yaw + math.pi, 2 * math.pi) - math.pi
 
     members = _segment_sum(torch.ones_like(point_probability), cluster, num_clusters)
-    score = _segment_sum(point_probability, cluster, num_clusters) / members
+    score_value = _segment_sum(point_probability, cluster, num_clusters) / members
+    if score == "localised":
+        within = 1.0 - torch.exp(-localisation_tolerance / scale[:, 0].clamp_min(1e-12))  # (K, 2) along, across
+        score_value = score_value * within.prod(dim=1)
     cluster_frame = torch.zeros(num_clusters, dtype=torch.int64, device=device).scatter_(0, cluster, frame)
     cluster_label = torch.zeros(num_clusters, dtype=torch.int64, device=device).scatter_(0, cluster, point_label)
     boxes = torch.cat([centers[:, 0], dims, yaw[:, :1]], dim=1)
@@ -171,12 +194,12 @@ def detect_objects(
         if in_frame.numel() == 0:
             detections.append(_empty_frame(steps, dtype, device))
             continue
-        kept = in_frame[batched_rotated_nms(boxes[in_frame], score[in_frame], cluster_label[in_frame], nms_iou)]
+        kept = in_frame[batched_rotated_nms(boxes[in_frame], score_value[in_frame], cluster_label[in_frame], nms_iou)]
         kept = kept[:max_objects]
         detections.append(
             {
                 "boxes": boxes[kept],
-                "scores": score[kept],
+                "scores": score_value[kept],
                 "labels": cluster_label[kept],
                 "trajectory": centers[kept],
                 "yaw": yaw[kept],

@@ -1,6 +1,7 @@
 """Where a detector's AP at a strict IoU goes: found but misplaced, or not found, and for which objects.
 
-    python -m lfplatform.evaluation.localisation CKPT [--split val] [--bandwidths 0.5,1,1.5,2] [--json F]
+    python -m lfplatform.evaluation.localisation CKPT [--split val] [--bandwidths 0.5,1,1.5,2]
+        [--scores probability,localised] [--json F]
 
 For one class and difficulty level (LEVEL_1: more than 5 points by default), over a split's frames:
 
@@ -9,7 +10,8 @@ For one class and difficulty level (LEVEL_1: more than 5 points by default), ove
 - for every object, its best detection (highest IoU, not the matched one) and that detection's errors: centre
   distance, heading modulo 180 degrees, signed length and width;
 - the same, binned by LiDAR points in the box at t = 0, which separates sparse far objects from dense near ones;
-- optionally AP at 0.7 for other mean-shift bandwidths (the decoder's one free length), the network run once.
+- optionally AP at the strictest IoU for other decoder settings, every combination of the mean-shift bandwidths
+  and the ranking scores given (``model.postprocess.bandwidth`` / ``score``), the network run once.
 
 It reads the checkpoint with ``weights_only=True`` and the split of the checkpoint's own data config.
 """
@@ -25,6 +27,7 @@ from typing import Any, Sequence
 
 import torch
 
+from lfplatform.decode.postprocess import SCORES
 from lfplatform.geometry.iou import bev_iou
 from lfplatform.metrics.ap import BEVAveragePrecision
 
@@ -127,15 +130,15 @@ def format_report(report: dict[str, Any]) -> str:
     for row in report["bins"]:
         lines.append(" ".join(f"{row[name]:>13}" if isinstance(row[name], (int, str)) else f"{row[name]:13.3f}"
                               for name in header))
-    if report.get("bandwidths"):
-        lines.append("mean-shift bandwidth (m) -> AP at 0.7 %: " + ", ".join(
-            f"{bandwidth}: {100 * ap:.1f}" for bandwidth, ap in report["bandwidths"].items()))
+    for variant in report.get("variants", []):
+        lines.append(f"bandwidth {variant['bandwidth']:g} m, score {variant['score']}: AP at "
+                     f"{max(IOU_THRESHOLDS):.1f} {100 * variant['ap']:.1f} %")
     return "\n".join(lines)
 
 
 def localisation_report(
     checkpoint: Path, split: str = "val", class_name: str = "vehicle", min_points: int = 6,
-    bandwidths: Sequence[float] = (),
+    bandwidths: Sequence[float] = (), scores: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Run a checkpoint over a split of its own data config and report where its AP goes (see the module doc)."""
     from lfplatform.data.datamodule import LaserFlowDataModule
@@ -169,14 +172,17 @@ def localisation_report(
                              for t in ap},
         "bins": summarise(errors), "decoder": dict(module.postprocess_cfg),
     }  # fmt: skip
-    if bandwidths:
+    if bandwidths or scores:
         chosen = dict(module.postprocess_cfg)
-        report["bandwidths"] = {}
-        for bandwidth in bandwidths:
-            module.postprocess_cfg.update(bandwidth=float(bandwidth))
-            swept = [frame for out, batch in outputs for frame in module.detect(out, batch)]
-            report["bandwidths"][float(bandwidth)] = average_precisions(
-                swept, targets, class_name, classes, min_points, thresholds=(0.7,))[0.7]
+        report["variants"] = []
+        for bandwidth in bandwidths or [chosen.get("bandwidth", 1.0)]:
+            for score in scores or [chosen.get("score", "probability")]:
+                module.postprocess_cfg.update(bandwidth=float(bandwidth), score=score)
+                varied = [frame for out, batch in outputs for frame in module.detect(out, batch)]
+                ap_strict = average_precisions(varied, targets, class_name, classes, min_points,
+                                               thresholds=(max(IOU_THRESHOLDS),))[max(IOU_THRESHOLDS)]
+                report["variants"].append({"bandwidth": float(bandwidth), "score": score, "ap": ap_strict})
+        module.postprocess_cfg.clear()
         module.postprocess_cfg.update(chosen)
     return report
 
@@ -191,6 +197,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--class", dest="class_name", default="vehicle", help="class name of the head (vehicle)")
     parser.add_argument("--min-points", type=int, default=6, help="fewest points in the box at t = 0 (6: LEVEL_1)")
     parser.add_argument("--bandwidths", default="", help="comma-separated mean-shift bandwidths (m) to compare")
+    parser.add_argument("--scores", default="", help=f"comma-separated ranking scores to compare ({', '.join(SCORES)})")
     parser.add_argument("--json", type=Path, help="also write the report as JSON")
     parser.add_argument("--verbose", action="store_true", help="tracebacks on errors")
     args = parser.parse_args(argv)
@@ -200,11 +207,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise ValueError
     except ValueError:
         parser.error(f"--bandwidths {args.bandwidths}: give positive metres separated by commas, e.g. 0.5,1,1.5")
+    scores = [name.strip() for name in args.scores.split(",") if name.strip()]
+    unknown = [name for name in scores if name not in SCORES]
+    if unknown:
+        parser.error(f"--scores {args.scores}: unknown {', '.join(unknown)}; use {', '.join(SCORES)}")
     if args.min_points < 0:
         parser.error(f"--min-points {args.min_points}: give a point count >= 0")
     torch.set_num_threads(max(1, torch.get_num_threads()))
     try:
-        report = localisation_report(args.checkpoint, args.split, args.class_name, args.min_points, bandwidths)
+        report = localisation_report(args.checkpoint, args.split, args.class_name, args.min_points, bandwidths, scores)
     except UserError as err:
         if args.verbose:
             raise

@@ -68,14 +68,20 @@ def check_optimization(optimizer: Mapping[str, Any], scheduler: Mapping[str, Any
 
 def check_postprocess(postprocess: Mapping[str, Any]) -> None:
     """``model.postprocess``: the keyword arguments of :func:`lfplatform.decode.postprocess.detect_objects`."""
-    from lfplatform.decode.postprocess import detect_objects
+    from lfplatform.decode.postprocess import SCORES, detect_objects
 
     known = {name for name, p in inspect.signature(detect_objects).parameters.items() if p.kind is p.KEYWORD_ONLY}
     unknown = sorted(set(postprocess) - known)
     if unknown:
         raise ConfigCheckError(f"unknown model.postprocess keys {unknown}; expected a subset of {sorted(known)}")
+    if "score" in postprocess and postprocess["score"] not in ("auto", *SCORES):
+        raise ConfigCheckError(
+            f"model.postprocess.score={postprocess['score']}: use auto (localised when the loss trains the "
+            f"uncertainty, else probability), {' or '.join(SCORES)}"
+        )
     ranges = {"score_threshold": (0.0, 1.0, False, False), "nms_iou": (0.0, 1.0, False, False),
-              "bandwidth": (0.0, None, True, False), "max_objects": (1, None, False, True)}
+              "bandwidth": (0.0, None, True, False), "max_objects": (1, None, False, True),
+              "localisation_tolerance": (0.0, None, True, False)}
     for key, (low, high, low_open, integer) in ranges.items():
         if key in postprocess:
             _number(f"model.postprocess.{key}", postprocess[key], low, high, low_open=low_open, integer=integer)

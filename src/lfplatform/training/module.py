@@ -87,6 +87,8 @@ class LaserFlowModule(L.LightningModule):
         self.classes = tuple(classes)
         self.optimizer_cfg, self.scheduler_cfg = dict(optimizer), dict(scheduler)
         self.postprocess_cfg, self.evaluation_cfg = dict(postprocess), dict(evaluation)
+        if self.postprocess_cfg.get("score") == "auto":  # the localised score needs scales the loss trained
+            self.postprocess_cfg["score"] = "localised" if getattr(loss, "uncertainty", True) else "probability"
         self.forecast = check_forecast(str(self.evaluation_cfg.get("forecast", "model")))
         self.future_interval = float(future_interval)
         lookup = [self.classes.index(name) if name in self.classes else 0 for name in CLASS_NAMES]
