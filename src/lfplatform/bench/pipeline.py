@@ -17,7 +17,7 @@ from lfplatform.data.samples import SampleBuilder
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.data.sim import SimConfig, simulate_scene
 from lfplatform.data.structures import CLASS_NAMES, Scene
-from lfplatform.decode.postprocess import detect_objects
+from lfplatform.decode.postprocess import detect_objects, resolve_postprocess
 from lfplatform.inference.streaming import batch_from_sweeps, sweep_input_from_scene
 from lfplatform.model.fusion.base import SweepFusion
 from lfplatform.model.network import LaserFlowNet
@@ -135,6 +135,7 @@ def pipeline_for(sensor: SensorSpec, settings: BenchSettings, frames: int) -> St
     """The staged pipeline of ``settings``' network on a scene simulated for ``sensor``, its last frame."""
     scene, builder = simulate_inputs(sensor, settings.num_sweeps, frames, settings.seed)
     network = inference_network(settings.model, settings.fusion, builder, settings.seed).to(settings.device)
-    postprocess = model_config(settings.model)["postprocess"]
+    model = model_config(settings.model)
+    postprocess = resolve_postprocess(model["postprocess"], uncertainty=bool(model.get("loss", {}).get("uncertainty", True)))
     return StagedPipeline(network, scene, builder, len(scene.sweeps) - 1, postprocess, settings.device)
 

@@ -26,6 +26,7 @@ max) keeps a single overconfident point from promoting a spurious cluster.
 from __future__ import annotations
 
 import math
+from typing import Any, Mapping
 
 import torch
 
@@ -40,6 +41,15 @@ class DetectionInputError(ValueError):
 
 
 SCORES = ("probability", "localised")
+
+
+def resolve_postprocess(postprocess: Mapping[str, Any], uncertainty: bool) -> dict[str, Any]:
+    """``model.postprocess`` as :func:`detect_objects` takes it: ``score: auto`` becomes ``localised`` when the
+    loss trains the uncertainty (``model.loss.uncertainty``) and ``probability`` when it does not."""
+    resolved = dict(postprocess)
+    if resolved.get("score") == "auto":
+        resolved["score"] = "localised" if uncertainty else "probability"
+    return resolved
 
 
 def _check_inputs(

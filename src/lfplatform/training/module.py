@@ -19,7 +19,7 @@ from torchmetrics.classification import BinaryPrecision, BinaryRecall
 
 from lfplatform.data.batch import Batch
 from lfplatform.data.structures import CLASS_NAMES
-from lfplatform.decode.postprocess import detect_objects
+from lfplatform.decode.postprocess import detect_objects, resolve_postprocess
 from lfplatform.decode.zero_motion import apply_forecast, check_forecast
 from lfplatform.errors import UserError
 from lfplatform.losses import LaserFlowLoss
@@ -86,9 +86,8 @@ class LaserFlowModule(L.LightningModule):
         self.loss = loss
         self.classes = tuple(classes)
         self.optimizer_cfg, self.scheduler_cfg = dict(optimizer), dict(scheduler)
-        self.postprocess_cfg, self.evaluation_cfg = dict(postprocess), dict(evaluation)
-        if self.postprocess_cfg.get("score") == "auto":  # the localised score needs scales the loss trained
-            self.postprocess_cfg["score"] = "localised" if getattr(loss, "uncertainty", True) else "probability"
+        self.postprocess_cfg = resolve_postprocess(postprocess, uncertainty=getattr(loss, "uncertainty", True))
+        self.evaluation_cfg = dict(evaluation)
         self.forecast = check_forecast(str(self.evaluation_cfg.get("forecast", "model")))
         self.future_interval = float(future_interval)
         lookup = [self.classes.index(name) if name in self.classes else 0 for name in CLASS_NAMES]
