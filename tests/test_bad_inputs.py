@@ -758,6 +758,35 @@ def test_evaluation_uses_the_checkpoints_data_unless_the_command_line_chooses_da
     assert not data_chosen(["database=1", "model.data=2"])
 
 
+def test_evaluation_takes_the_command_lines_decoding_over_the_checkpoints(tmp_path):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from omegaconf import OmegaConf
+
+    from lfplatform import configs_dir
+    from lfplatform.training.commands import model_config_for
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=configs_dir(), version_base="1.3"):
+        cfg = compose(config_name="lfplatform", overrides=["model.postprocess.score=localised",
+                                                           "model.postprocess.nms_iou=0.5", "model.backbone.channels=8"])
+    GlobalHydra.instance().clear()
+    trained = OmegaConf.to_container(cfg, resolve=True)
+    trained["model"]["backbone"]["channels"] = 32
+    trained["model"]["postprocess"] = {"score_threshold": 0.2, "bandwidth": 1.0, "nms_iou": 0.3, "max_objects": 200}
+    checkpoint = {"state_dict": {}, "hyper_parameters": {"config": trained}}
+
+    evaluated = model_config_for(cfg, checkpoint, "validate", overrides=[
+        "model.postprocess.score=localised", "model.postprocess.nms_iou=0.5", "model.backbone.channels=8"])
+    assert evaluated.model.postprocess.score == "localised" and evaluated.model.postprocess.nms_iou == 0.5
+    assert evaluated.model.postprocess.score_threshold == 0.2  # not on the command line: the checkpoint's
+    assert evaluated.model.backbone.channels == 32  # the architecture is the checkpoint's
+    unchanged = model_config_for(cfg, checkpoint, "validate", overrides=["trainer.max_steps=1"])
+    assert unchanged.model.postprocess == OmegaConf.create(trained["model"]["postprocess"])
+    whole = model_config_for(cfg, checkpoint, "test", overrides=["model.postprocess={score: localised}"])
+    assert whole.model.postprocess.score == "localised" and whole.model.postprocess.nms_iou == 0.5
+
+
 # ---------------------------------------------------------------------------------------------- logs through the CLI
 def _good_log(root: Path, split: str, name: str, scene_name: str | None = None) -> Path:
     from lfplatform.data.sensor import SensorSpec

@@ -115,6 +115,19 @@ def group_chosen(overrides: list[str], group: str) -> bool:
     return any(item.lstrip("+").split("=", 1)[0] == group for item in overrides)
 
 
+def postprocess_chosen(overrides: list[str], postprocess: dict[str, Any]) -> set[str]:
+    """The keys of ``postprocess`` (the composed ``model.postprocess``) that command-line overrides set:
+    ``model.postprocess.score=localised`` -> ``{"score"}``; all of them for ``model.postprocess={...}``."""
+    chosen = set()
+    for item in overrides:
+        key = item.lstrip("+~").split("=", 1)[0]
+        if key == "model.postprocess":
+            return set(postprocess)
+        if key.startswith("model.postprocess.") and key.split(".")[2] in postprocess:
+            chosen.add(key.split(".")[2])
+    return chosen
+
+
 def data_chosen(overrides: list[str]) -> bool:
     """Whether command-line overrides choose the data (``data=...``, ``data.x=...``, ``experiment=...``)."""
     keys = (item.lstrip("+~").split("=", 1)[0] for item in overrides)
@@ -141,7 +154,8 @@ _MACHINE_DATA_KEYS = ("num_workers",)
 def model_config_for(cfg: DictConfig, checkpoint: dict[str, Any] | None, command: str,
                      overrides: list[str] | None = None) -> DictConfig:
     """For evaluation commands the architecture comes from the checkpoint: the network groups the command line
-    does not choose (no ``fusion=``/``curriculum=``/``head=`` override: the defaults list's choice) and the model. So does the data: the
+    does not choose (no ``fusion=``/``curriculum=``/``head=`` override: the defaults list's choice) and the model,
+    except the decoding keys the command line sets (``model.postprocess.score=localised``). So does the data: the
     checkpoint's whole data config when the command line chooses none (``overrides`` holds no ``data``/
     ``experiment`` override; the cache folder and loader workers stay this machine's), else the command line's
     data with the checkpoint's sensor and sweep layout. Which data is evaluated is logged either way."""
@@ -154,7 +168,12 @@ def model_config_for(cfg: DictConfig, checkpoint: dict[str, Any] | None, command
     for group in NETWORK_GROUPS:
         if not group_chosen(overrides or [], group) or group not in merged:
             merged[group] = stored.get(group, merged.get(group))
+    current_postprocess = merged["model"].get("postprocess") or {}
+    chosen_postprocess = postprocess_chosen(overrides or [], current_postprocess)
     merged["model"] = stored.get("model", merged["model"])
+    if chosen_postprocess:  # decoding is an evaluation choice: the command line's wins over the checkpoint's
+        merged["model"].setdefault("postprocess", {}).update(
+            {key: current_postprocess[key] for key in chosen_postprocess})
     stored_data = stored.get("data") if isinstance(stored.get("data"), dict) else {}
     if stored_data and not data_chosen(overrides or []):
         data = json.loads(json.dumps(stored_data))
