@@ -475,3 +475,56 @@ def test_equalised_mean_gradient_keeps_the_value_and_scale_gradients_and_rescale
 
     with pytest.raises(LossInputError, match="model.loss.mean_gradient must be one of kl, equalised"):
         LaserFlowLoss(mean_gradient="beta")
+
+
+def _turn_heading(out, pixel, step, angle):
+    """Turn the predicted heading at ``step`` (and so all later ones) by ``angle`` radians."""
+    b, row, col, _ = pixel
+    with torch.no_grad():
+        out.rotation[b, step, :, row, col] = rotation_2d(torch.tensor(2.0 * angle)) @ out.rotation[b, step, :, row, col]
+
+
+@pytest.mark.parametrize("uncertainty, mean_gradient", [(True, "kl"), (True, "equalised"), (False, "kl")])
+def test_disentangled_box_gradient_keeps_the_value_and_does_not_shrink_the_dims(uncertainty, mean_gradient):
+    """box_gradient="disentangled": the joint loss's value and scale gradients; a heading error alone makes the
+    joint corner loss pull the (correct) length down, while the disentangled gradient leaves the dims alone."""
+    pixel = (0, 0, 1, 0)
+    gt_scale = torch.full((NUM_STEPS,), 0.2)
+    results = {}
+    for mode in ("joint", "disentangled"):
+        batch, out = _make_case(TRACKS, [pixel], scale=0.2)  # predicted b = gt b: the KL is flat at zero error
+        _turn_heading(out, pixel, 0, math.radians(8.0))
+        loss, per_step = trajectory_loss(out, batch, batch.cls, gt_scale if uncertainty else None,
+                                         uncertainty=uncertainty, mean_gradient=mean_gradient, box_gradient=mode)
+        loss.backward()
+        results[mode] = (loss.detach(), per_step.detach(), out.log_dims.grad[0, :, 0, 1].clone(),
+                         out.log_scale.grad.clone(), out.rotation.grad[0, 0, :, 0, 1].clone())
+    (loss_j, step_j, dims_j, scale_j, rot_j), (loss_d, step_d, dims_d, scale_d, rot_d) = results.values()
+    assert loss_d.item() == pytest.approx(loss_j.item(), rel=1e-6) and loss_j.item() > 1e-3
+    assert torch.allclose(step_d, step_j, rtol=1e-6)
+    assert torch.allclose(scale_d, scale_j, atol=1e-7)
+    if uncertainty:  # (the L1's sign gradients of the eight corner errors happen to cancel here)
+        assert dims_j[0] > 1e-3  # descent shortens the box
+    assert dims_d.abs().max() < 1e-5
+    assert rot_d.abs().max() > 1e-3  # the heading is still corrected
+
+
+def test_disentangled_box_gradient_equals_the_joint_one_when_only_the_centre_errs():
+    pixels = [(0, 0, 1, 0), (0, 1, 5, 1)]
+    gt_scale = torch.full((NUM_STEPS,), 0.2)
+    grads = {}
+    for mode in ("joint", "disentangled"):
+        batch, out = _make_case(TRACKS, pixels, scale=0.2)
+        _shift_along_track(out, batch, (0, 1, 5, 1), 0, 0.6, -0.3)
+        trajectory_loss(out, batch, batch.cls, gt_scale, box_gradient=mode)[0].backward()
+        grads[mode] = (out.displacement.grad.clone(), out.log_dims.grad.clone(), out.rotation.grad.clone())
+    for joint, disentangled in zip(grads["joint"], grads["disentangled"]):
+        assert torch.allclose(disentangled, joint, atol=1e-5)
+    assert grads["joint"][0].abs().max() > 1e-3
+    batch, out = _make_case(TRACKS, pixels)
+    with pytest.raises(LossInputError, match="box_gradient must be one of joint, disentangled"):
+        trajectory_loss(out, batch, batch.cls, gt_scale, box_gradient="monodis")
+    from lfplatform.losses import LaserFlowLoss
+
+    with pytest.raises(LossInputError, match="model.loss.box_gradient must be one of joint, disentangled"):
+        LaserFlowLoss(box_gradient="separate")

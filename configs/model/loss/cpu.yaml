@@ -16,3 +16,4 @@ cls_normalizer: foreground
 object_weight: capped
 object_weight_cap: 20
 mean_gradient: equalised   # kl (the paper's) | equalised
+box_gradient: joint        # joint (the paper's) | disentangled (docs/results.md, "Box gradient")

@@ -7,3 +7,4 @@ cls_normalizer: valid
 object_weight: object
 object_weight_cap: 20
 mean_gradient: kl          # the KL as it stands (the means' gradient is 1/b times a factor)
+box_gradient: joint        # the corner loss as it stands

@@ -10,7 +10,7 @@ from lfplatform.data.batch import Batch
 from lfplatform.losses.focal import NORMALIZERS, focal_loss
 from lfplatform.errors import UserError
 from lfplatform.losses.laplace import LossInputError
-from lfplatform.losses.trajectory import MEAN_GRADIENTS, OBJECT_WEIGHTS, trajectory_loss
+from lfplatform.losses.trajectory import BOX_GRADIENTS, MEAN_GRADIENTS, OBJECT_WEIGHTS, trajectory_loss
 from lfplatform.model.outputs import HeadOutput
 
 
@@ -34,6 +34,8 @@ class LaserFlowLoss(nn.Module):
             :func:`lfplatform.losses.trajectory.trajectory_loss` ("object" is the paper's per-object average).
         mean_gradient: "kl" (the paper's) or "equalised" (every step's motion pushed as hard as the t = 0 box,
             same loss value), see :mod:`lfplatform.losses.trajectory`.
+        box_gradient: "joint" (the paper's corner loss) or "disentangled" (centre, heading and dims each
+            trained on their own corners with the other parts at the ground truth, same loss value).
 
     The paper's values are ``configs/model/loss/paper.yaml`` (lambda 4, valid, object); the CPU recipe is
     ``configs/model/loss/cpu.yaml``.
@@ -48,6 +50,7 @@ class LaserFlowLoss(nn.Module):
         object_weight: str = "object",
         object_weight_cap: int = 20,
         mean_gradient: str = "kl",
+        box_gradient: str = "joint",
     ) -> None:
         super().__init__()
         if lambda_reg < 0:
@@ -65,8 +68,10 @@ class LaserFlowLoss(nn.Module):
             raise LossConfigError(f"model.loss.object_weight_cap must be >= 1 point, got {object_weight_cap}")
         if mean_gradient not in MEAN_GRADIENTS:
             raise LossConfigError(f"model.loss.mean_gradient must be one of {', '.join(MEAN_GRADIENTS)}, got {mean_gradient!r}")
+        if box_gradient not in BOX_GRADIENTS:
+            raise LossConfigError(f"model.loss.box_gradient must be one of {', '.join(BOX_GRADIENTS)}, got {box_gradient!r}")
         self.cls_normalizer = cls_normalizer
-        self.mean_gradient = mean_gradient
+        self.mean_gradient, self.box_gradient = mean_gradient, box_gradient
         self.object_weight, self.object_weight_cap = object_weight, int(object_weight_cap)
 
     def forward(
@@ -95,6 +100,7 @@ class LaserFlowLoss(nn.Module):
             object_weight=self.object_weight,
             object_weight_cap=self.object_weight_cap,
             mean_gradient=self.mean_gradient,
+            box_gradient=self.box_gradient,
         )
         return {"total": cls + self.lambda_reg * reg, "cls": cls, "reg": reg, "reg_t": reg_t}
 
@@ -102,5 +108,5 @@ class LaserFlowLoss(nn.Module):
         return (
             f"lambda_reg={self.lambda_reg}, gamma={self.gamma}, uncertainty={self.uncertainty}, "
             f"cls_normalizer={self.cls_normalizer}, object_weight={self.object_weight}, cap={self.object_weight_cap}, "
-            f"mean_gradient={self.mean_gradient}"
+            f"mean_gradient={self.mean_gradient}, box_gradient={self.box_gradient}"
         )

@@ -34,6 +34,14 @@ step t = 0..T where the ground truth exists:
   error of a moving car says nothing about where it is now. The loss value and the gradients on the scales
   are the paper's either way (the added term is zero in value), so the fixed points of means and scales are
   unchanged; only the relative learning rates differ, as with beta-NLL (Seitzer et al., ICLR 2022).
+- Box gradient. The corners couple the box's parts: while the heading is uncertain, a shorter box moves its
+  corners less under a heading error (and the cross-track scale is the smaller, so those errors weigh more),
+  and the joint corner loss (``box_gradient="joint"``, the paper's) pulls the dims below the truth.
+  ``"disentangled"`` keeps the loss value and the scales' gradients, but takes each part's gradient from the
+  corners of that part with the others at the ground truth: the centres' with the true dims and heading, the
+  heading's with the true centres and dims, the dims' with the true centres and heading (the disentangled
+  loss of MonoDIS, Simonelli et al., ICCV 2019). With ``equalised`` the motion's boosted gradient is split the
+  same way.
 """
 
 from __future__ import annotations
@@ -51,6 +59,7 @@ from lfplatform.model.outputs import HeadOutput
 
 OBJECT_WEIGHTS = ("object", "capped", "pixel")
 MEAN_GRADIENTS = ("kl", "equalised")
+BOX_GRADIENTS = ("joint", "disentangled")
 
 
 def _check_inputs(out: HeadOutput, batch: Batch, cls_target: torch.Tensor, gt_scale: torch.Tensor | None,
@@ -92,6 +101,7 @@ def trajectory_loss(
     object_weight: str = "object",
     object_weight_cap: int = 20,
     mean_gradient: str = "kl",
+    box_gradient: str = "joint",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """L_reg over the foreground pixels of a batch.
 
@@ -112,6 +122,9 @@ def trajectory_loss(
         mean_gradient: "kl" (the paper's divergence) or "equalised" (step t's gradient on the motion of steps
             1..t scaled by b_t / b_0, the t = 0 box's as the KL's, same loss value; see the module docstring).
             Only with ``uncertainty``.
+        box_gradient: "joint" (the paper's corner loss) or "disentangled" (each of centre, heading and dims
+            gets the gradient of its own corners with the other parts at the ground truth; same loss value and
+            scale gradients; see the module docstring).
 
     Returns:
         loss: scalar sum_{o,t} w_t v_ot l_ot / sum_{o,t} v_ot, l_ot the object's (pixel-averaged) loss at
@@ -129,6 +142,8 @@ def trajectory_loss(
         raise LossInputError(f"trajectory_loss: object_weight_cap must be >= 1 point, got {object_weight_cap}")
     if mean_gradient not in MEAN_GRADIENTS:
         raise LossInputError(f"trajectory_loss: mean_gradient must be one of {', '.join(MEAN_GRADIENTS)}, got {mean_gradient!r}")
+    if box_gradient not in BOX_GRADIENTS:
+        raise LossInputError(f"trajectory_loss: box_gradient must be one of {', '.join(BOX_GRADIENTS)}, got {box_gradient!r}")
     if uncertainty and gt_scale is None:
         raise LossInputError("trajectory_loss: uncertainty=True needs gt_scale (T+1,); pass curriculum.gt_scale()")
     num_objects = batch.boxes.shape[1]
@@ -146,39 +161,62 @@ def trajectory_loss(
     traj = decode_trajectories(
         xyz[:, :2], azimuth, pred["log_dims"], pred["displacement"], pred["rotation"], pred["log_scale"]
     )
-    pred_corners = box_corners(traj.centers, traj.dims.unsqueeze(1).expand(-1, num_steps, -1), traj.yaw)
+    pred_dims = traj.dims.unsqueeze(1).expand(-1, num_steps, -1)
 
     gt = batch.boxes[b_idx, obj].float()  # (P, T+1, 5)
     gt_valid = batch.box_valid[b_idx, obj]  # (P, T+1)
     pred_yaw = traj.yaw.detach()
     gt_yaw = gt[..., 4] + math.pi * torch.round((pred_yaw - gt[..., 4]) / math.pi)
-    gt_corners = box_corners(gt[..., 0:2], gt[..., 2:4], gt_yaw)  # (P, T+1, 4, 2)
-
+    gt_centers, gt_dims = gt[..., 0:2], gt[..., 2:4]
+    gt_corners = box_corners(gt_centers, gt_dims, gt_yaw)  # (P, T+1, 4, 2)
     # R^T a - R^T b = R^T (a - b): rotating the corner error is rotating both corner sets.
     to_track = rotation_2d(pred_yaw).transpose(-1, -2).unsqueeze(2)  # (P, T+1, 1, 2, 2)
-    error = torch.einsum("ptkij,ptkj->ptki", to_track, pred_corners - gt_corners)  # (P, T+1, 4, 2)
+
+    def track_error(centers: torch.Tensor, dims: torch.Tensor, yaw: torch.Tensor) -> torch.Tensor:
+        """(P, T+1, 4, 2) corner errors of the box (centers, dims, yaw), along / cross the predicted track."""
+        return torch.einsum("ptkij,ptkj->ptki", to_track, box_corners(centers, dims, yaw) - gt_corners)
+
+    def part_errors(centers: torch.Tensor, dims: torch.Tensor | None, yaw: torch.Tensor) -> list[torch.Tensor]:
+        """The corner errors whose gradients train the box: the joint box's, or one per part with the other
+        parts at the ground truth (``disentangled``; dims None: the dims get no gradient)."""
+        if box_gradient == "joint":
+            return [track_error(centers, dims, yaw)]
+        parts = [track_error(centers, gt_dims, gt_yaw), track_error(gt_centers, gt_dims, yaw)]
+        return parts + ([track_error(gt_centers, dims, gt_yaw)] if dims is not None else [])
+
+    def gradient_only(divergence, errors: list[torch.Tensor]) -> torch.Tensor:
+        """Zero in value; the gradient of ``divergence`` at each of ``errors``."""
+        return sum(divergence(e) - divergence(e.detach()) for e in errors)
+
+    error = track_error(traj.centers, pred_dims, traj.yaw)
     if uncertainty:
         log_b_gt = torch.log(gt_scale.to(error)).view(1, num_steps, 1, 1)
         log_b = pred["log_scale"].unsqueeze(2)  # (P, T+1, 1, 2)
+        log_b_fixed = log_b.detach()
         zero = torch.zeros_like(error)
-        per_dim = laplace_kl_from_log_scales(zero, log_b_gt, error, log_b)
+
+        def fixed_scale_divergence(e: torch.Tensor) -> torch.Tensor:
+            return laplace_kl_from_log_scales(zero, log_b_gt, e, log_b_fixed)
+
+        if box_gradient == "joint":
+            per_dim = laplace_kl_from_log_scales(zero, log_b_gt, error, log_b)
+        else:  # the joint divergence's value and scale gradients, the means' gradients per part
+            per_dim = laplace_kl_from_log_scales(zero, log_b_gt, error.detach(), log_b) + gradient_only(
+                fixed_scale_divergence, part_errors(traj.centers, pred_dims, traj.yaw))
         if mean_gradient == "equalised":
-            log_b_fixed = log_b.detach()
             boost = torch.exp(log_b_fixed - log_b_fixed[:, :1])  # b_t / b_0 per axis
             # The same corners with the t = 0 box (centre, yaw, dims) held fixed, so that the boosted gradient
             # reaches the motion increments of steps 1..t only: a late step's error says where the object goes,
             # not where it is now, and must not drag the t = 0 box (c_t = c_0 + sum_s R d_s).
             centers = traj.centers - traj.centers[:, :1] + traj.centers[:, :1].detach()
             yaw = traj.yaw - traj.yaw[:, :1] + traj.yaw[:, :1].detach()
-            dims = traj.dims.detach().unsqueeze(1).expand(-1, num_steps, -1)
-            motion_error = torch.einsum("ptkij,ptkj->ptki", to_track, box_corners(centers, dims, yaw) - gt_corners)
-            # zero in value (motion_error equals error); its gradient is (b_t / b_0 - 1) times the KL's
-            per_dim = per_dim + (boost - 1.0) * (
-                laplace_kl_from_log_scales(zero, log_b_gt, motion_error, log_b_fixed)
-                - laplace_kl_from_log_scales(zero, log_b_gt, motion_error.detach(), log_b_fixed)
-            )
-    else:
+            dims = pred_dims.detach() if box_gradient == "joint" else None
+            # zero in value; its gradient is (b_t / b_0 - 1) times the KL's
+            per_dim = per_dim + (boost - 1.0) * gradient_only(fixed_scale_divergence, part_errors(centers, dims, yaw))
+    elif box_gradient == "joint":
         per_dim = torch.abs(error)
+    else:
+        per_dim = torch.abs(error.detach()) + gradient_only(torch.abs, part_errors(traj.centers, pred_dims, traj.yaw))
     per_point_step = per_dim.mean(dim=(2, 3))  # (P, T+1)
 
     flat_object = b_idx * num_objects + obj
