@@ -130,6 +130,8 @@ CONFIG_CASES = [
      ["model.loss.object_weight must be one of object, capped, pixel"]),
     ("model.loss.mean_gradient=beta", [*FIT, "model.loss.mean_gradient=beta"],
      ["model.loss.mean_gradient must be one of kl, equalised"]),
+    ("model.loss.box_gradient=monodis", [*FIT, "model.loss.box_gradient=monodis"],
+     ["model.loss.box_gradient must be one of joint, disentangled"]),
     ("model/loss=nope", [*FIT, "model/loss=nope"], ["unknown model/loss 'nope'", "cpu"]),
     ("evaluation.headline_level=LEVEL_3", [*FIT, "evaluation.headline_level=LEVEL_3"],
      ["evaluation.headline_level must name one of evaluation.levels"]),
