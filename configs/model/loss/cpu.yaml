@@ -1,5 +1,5 @@
 # The CPU recipe's objective (the default; docs/results.md, "Training recipe"): the same terms as the paper with
-# three changes so that a short CPU budget trains both heads and the forecasts:
+# four changes so that a short CPU budget trains both heads, the forecasts and well-placed boxes:
 # - the focal loss is divided by the foreground pixel count (RetinaNet) instead of all pixels, and lambda = 1:
 #   at initialisation the paper's weighting gives the classifier 1/300 of the regression's gradient on the
 #   shared layers, and the classifier then barely learns in a few thousand steps;
@@ -8,6 +8,9 @@
 # - mean_gradient: equalised: every forecast step's motion is pushed as hard as the t = 0 box (the KL's mean
 #   gradient is 1/b, and b grows to metres at 3 s while the forecast is poor, so with the plain KL the forecasts
 #   stayed at zero motion through a 900-step run); same loss value, same scale gradients, the t = 0 box untouched.
+# - box_gradient: disentangled: centre, heading and dims each trained on their own corners with the other parts at
+#   the ground truth (same loss value): the joint corner loss kept the boxes 0.3-0.6 m short while the heading was
+#   uncertain; AP at 0.7 IoU was higher in each of three paired runs (docs/results.md, "The 450-step fit").
 # The paper's values: model/loss=paper.
 lambda_reg: 1.0
 gamma: 2.0
@@ -16,4 +19,4 @@ cls_normalizer: foreground
 object_weight: capped
 object_weight_cap: 20
 mean_gradient: equalised   # kl (the paper's) | equalised
-box_gradient: joint        # joint (the paper's) | disentangled (docs/results.md, "Box gradient")
+box_gradient: disentangled # joint (the paper's) | disentangled (docs/results.md, "The 450-step fit")

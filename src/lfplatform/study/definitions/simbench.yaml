@@ -7,6 +7,9 @@
 # step, one validation, the test split: about 23 minutes per run). The curve has not plateaued there (AP and
 # the forecast still improve at step 900), so the study compares the rows early in training; a longer budget
 # needs a faster machine (data=simbench-full is the GPU study).
+# Measured 2026-12-16 with the joint box gradient (seed 0, 2 cores shared with one or two other trainings): fit
+# 12.4-20.6 minutes, test 2.0-2.8 minutes per row; those runs were set aside when the recipe switched to the
+# disentangled box gradient (docs/results.md, "The 450-step fit"), and the study restarted with it.
 #   lfplatform ablate --background            (resumable: rerun the same command to continue)
 name: simbench
 seeds: [0, 1, 2]
