@@ -13,7 +13,7 @@ from lfplatform.curriculum import NoCurriculum, UncertaintyCurriculum
 from lfplatform.data.batch import Batch
 from lfplatform.geometry.trajectories import decode_trajectories, encode_trajectories
 from lfplatform.geometry.boxes import rotation_2d
-from lfplatform.losses import LaserFlowLoss, LossInputError, focal_loss, laplace_kl, trajectory_loss
+from lfplatform.losses import LaserFlowLoss, LossInputError, focal_loss, heading_vector_loss, laplace_kl, trajectory_loss
 from lfplatform.model.outputs import HeadOutput
 
 
@@ -365,7 +365,7 @@ def test_laserflow_loss_combines_terms_with_curriculum():
     curriculum = UncertaintyCurriculum(NUM_STEPS)
     curriculum.set_alpha(0.5)
     losses = LaserFlowLoss(lambda_reg=4.0, gamma=2.0)(out, batch, batch.cls, curriculum)
-    assert set(losses) == {"total", "cls", "reg", "reg_t"} and losses["reg_t"].shape == (NUM_STEPS,)
+    assert set(losses) == {"total", "cls", "reg", "heading", "reg_t"} and losses["reg_t"].shape == (NUM_STEPS,)
     cls = focal_loss(out.logits, batch.cls, batch.valid[:, 0], 2.0)
     reg, _ = trajectory_loss(out, batch, batch.cls, curriculum.gt_scale())
     assert losses["cls"].item() == pytest.approx(cls.item())
@@ -528,3 +528,70 @@ def test_disentangled_box_gradient_equals_the_joint_one_when_only_the_centre_err
 
     with pytest.raises(LossInputError, match="model.loss.box_gradient must be one of joint, disentangled"):
         LaserFlowLoss(box_gradient="separate")
+
+
+# ------------------------------------------------------------------------------------ the heading term
+
+
+def _set_heading(out, batch, pixel, error: float) -> None:
+    """Make the pixel's t = 0 rotation output decode to its object's true yaw + ``error`` (radians)."""
+    b, row, col, k = pixel
+    azimuth = math.atan2(float(batch.xyz[b, 0, row, col, 1]), float(batch.xyz[b, 0, row, col, 0]))
+    relative = float(batch.boxes[b, k, 0, 4]) + error - azimuth
+    with torch.no_grad():
+        out.rotation[b, 0, :, row, col] = torch.tensor([math.cos(2 * relative), math.sin(2 * relative)])
+
+
+def test_heading_term_is_the_l1_to_the_doubled_angle_target_per_object():
+    pixels = [(0, 0, 1, 0), (0, 0, 2, 0), (0, 1, 5, 1), (0, 1, 6, 2)]
+    batch, out = _make_case(TRACKS, pixels)
+    assert heading_vector_loss(out, batch, batch.cls).item() == pytest.approx(0.0, abs=1e-6)
+    with torch.no_grad():
+        out.rotation[0, 0, :, 0, 1] = torch.tensor([0.6, 0.8])  # one of object 0's two pixels
+        out.rotation[0, 1:, :, 0, 1] = 7.0  # later steps are not this term's
+    x, y = (float(v) for v in batch.xyz[0, 0, 0, 1, :2])
+    relative = float(batch.boxes[0, 0, 0, 4]) - math.atan2(y, x)
+    pixel_loss = (abs(0.6 - math.cos(2 * relative)) + abs(0.8 - math.sin(2 * relative))) / 2
+    # objects count once: (pixel_loss / 2 + 0 + 0) / 3 objects
+    assert heading_vector_loss(out, batch, batch.cls).item() == pytest.approx(pixel_loss / 6, rel=1e-5)
+    assert heading_vector_loss(out, batch, batch.cls, object_weight="pixel").item() == pytest.approx(
+        pixel_loss / 4, rel=1e-5)
+    batch.box_valid[0, 0, 0] = False  # object 0 has no box at t = 0: only objects 1 and 2 count
+    assert heading_vector_loss(out, batch, batch.cls).item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_heading_term_pushes_both_sides_of_the_quarter_turn_the_same_way():
+    """A car at right angles to the ray, two of its pixels predicted 89 and 91 degrees off: the corner loss
+    turns them in opposite directions (through one shared weight the pushes cancel); the heading term pulls both
+    at their common doubled-angle target."""
+    tracks = [[_object_track(10.0, 0.0, math.pi / 2, 0.0, 0.0)]]
+    pixels = [(0, 0, 1, 0), (0, 1, 5, 0)]
+    batch, out = _make_case(tracks, pixels, scale=0.3)
+    for pixel, error in zip(pixels, (math.radians(89.0), math.radians(91.0))):
+        _set_heading(out, batch, pixel, error)
+    gt_scale = torch.full((NUM_STEPS,), 0.3)
+    corner = torch.autograd.grad(trajectory_loss(out, batch, batch.cls, gt_scale)[0], out.rotation)[0]
+    heading = torch.autograd.grad(heading_vector_loss(out, batch, batch.cls), out.rotation)[0]
+    corner_pair = [corner[0, 0, :, row, col] for _, row, col, _ in pixels]
+    heading_pair = [heading[0, 0, :, row, col] for _, row, col, _ in pixels]
+    assert torch.dot(*corner_pair) < -0.9 * corner_pair[0].norm() * corner_pair[1].norm()  # opposite
+    assert (corner_pair[0] + corner_pair[1]).norm() < 0.2 * corner_pair[0].norm()
+    # the outputs sit near (1, 0), the target of both near (-1, 0): both are pulled down in w^x, through the origin
+    for (_, row, col, _), gradient in zip(pixels, heading_pair):
+        assert out.rotation[0, 0, 0, row, col] > 0.99 and gradient[0] > 0
+    assert (heading_pair[0] + heading_pair[1]).norm() > heading_pair[0].norm()
+
+
+def test_laserflow_loss_adds_the_weighted_heading_term():
+    pixels = [(0, 0, 1, 0), (0, 1, 5, 1)]
+    batch, out = _make_case(TRACKS, pixels, scale=0.3)
+    _set_heading(out, batch, pixels[0], math.radians(40.0))
+    curriculum = NoCurriculum(NUM_STEPS)
+    paper = LaserFlowLoss()(out, batch, batch.cls, curriculum)
+    assert paper["heading"].item() > 0.1
+    assert paper["total"].item() == pytest.approx((paper["cls"] + 4.0 * paper["reg"]).item(), rel=1e-6)
+    weighted = LaserFlowLoss(heading_weight=0.5)(out, batch, batch.cls, curriculum)
+    assert weighted["total"].item() == pytest.approx((paper["total"] + 0.5 * paper["heading"]).item(), rel=1e-6)
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(LossInputError, match="model.loss.heading_weight must be a finite weight >= 0"):
+            LaserFlowLoss(heading_weight=bad)

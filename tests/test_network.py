@@ -237,6 +237,24 @@ def test_head_initial_outputs_follow_the_priors():
         MulticlassHead(16, STEPS, prior_probability=0.5)
 
 
+def test_head_rotation_init_frees_only_the_current_heading():
+    features = torch.randn(2, 16, H, W, generator=torch.Generator().manual_seed(0))
+    torch.manual_seed(0)
+    along_ray = VehicleHead(16, STEPS)(features).rotation  # (B, T+1, 2, H, W)
+    torch.manual_seed(0)
+    free = VehicleHead(16, STEPS, rotation_init="zero")(features).rotation
+    half_angle = lambda rotation: 0.5 * torch.atan2(rotation[:, :, 1], rotation[:, :, 0])  # noqa: E731
+    # azimuth: every t = 0 box along its ray; zero: headings relative to the ray spread over the half turn
+    assert half_angle(along_ray)[:, 0].abs().mean() < 0.05
+    assert half_angle(free)[:, 0].abs().mean() > 0.5
+    assert (half_angle(free)[:, 0] > 0.5).any() and (half_angle(free)[:, 0] < -0.5).any()
+    # the later steps' increments start at no turn either way
+    for rotation in (along_ray, free):
+        assert half_angle(rotation)[:, 1:].abs().mean() < 0.05
+    with pytest.raises(NetworkInputError, match="rotation_init must be one of azimuth, zero, got 'random'"):
+        VehicleHead(16, STEPS, rotation_init="random")
+
+
 def test_build_network_rejects_bad_configs_and_mismatched_batches(monkeypatch):
     kwargs = dict(in_channels=3, num_sweeps=SWEEPS, num_time_steps=STEPS, sensor=SENSOR)
     with pytest.raises(NetworkInputError, match=r"unknown option\(s\) \['kernels'\] for fusion 'late'"):

@@ -20,3 +20,4 @@ object_weight: capped
 object_weight_cap: 20
 mean_gradient: equalised   # kl (the paper's) | equalised
 box_gradient: disentangled # joint (the paper's) | disentangled (docs/results.md, "The 450-step fit")
+heading_weight: 0.0      # L1 on the t = 0 rotation output (losses/heading.py); 0: off, as in the paper

@@ -8,3 +8,4 @@ object_weight: object
 object_weight_cap: 20
 mean_gradient: kl          # the KL as it stands (the means' gradient is 1/b times a factor)
 box_gradient: joint        # the corner loss as it stands
+heading_weight: 0.0      # no such term in the paper

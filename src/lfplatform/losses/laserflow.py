@@ -1,6 +1,9 @@
-"""The total LaserFlow training objective L_total = L_cls + lambda L_reg (paper Section III-C)."""
+"""The total LaserFlow training objective L_total = L_cls + lambda L_reg (paper Section III-C), plus an optional
+heading term (``heading_weight``, 0 in the paper's objective)."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import nn
@@ -8,6 +11,7 @@ from torch import nn
 from lfplatform.curriculum.curricula import Curriculum
 from lfplatform.data.batch import Batch
 from lfplatform.losses.focal import NORMALIZERS, focal_loss
+from lfplatform.losses.heading import heading_vector_loss
 from lfplatform.errors import UserError
 from lfplatform.losses.laplace import LossInputError
 from lfplatform.losses.trajectory import BOX_GRADIENTS, MEAN_GRADIENTS, OBJECT_WEIGHTS, trajectory_loss
@@ -36,6 +40,8 @@ class LaserFlowLoss(nn.Module):
             same loss value), see :mod:`lfplatform.losses.trajectory`.
         box_gradient: "joint" (the paper's corner loss) or "disentangled" (centre, heading and dims each
             trained on their own corners with the other parts at the ground truth, same loss value).
+        heading_weight: weight of the L1 term on the t = 0 rotation output (:mod:`lfplatform.losses.heading`),
+            added to the total as is; 0 (the paper's objective) leaves it out of the gradient.
 
     The paper's values are ``configs/model/loss/paper.yaml`` (lambda 4, valid, object); the CPU recipe is
     ``configs/model/loss/cpu.yaml``.
@@ -51,6 +57,7 @@ class LaserFlowLoss(nn.Module):
         object_weight_cap: int = 20,
         mean_gradient: str = "kl",
         box_gradient: str = "joint",
+        heading_weight: float = 0.0,
     ) -> None:
         super().__init__()
         if lambda_reg < 0:
@@ -70,6 +77,9 @@ class LaserFlowLoss(nn.Module):
             raise LossConfigError(f"model.loss.mean_gradient must be one of {', '.join(MEAN_GRADIENTS)}, got {mean_gradient!r}")
         if box_gradient not in BOX_GRADIENTS:
             raise LossConfigError(f"model.loss.box_gradient must be one of {', '.join(BOX_GRADIENTS)}, got {box_gradient!r}")
+        if not (math.isfinite(heading_weight) and heading_weight >= 0):
+            raise LossConfigError(f"model.loss.heading_weight must be a finite weight >= 0, got {heading_weight}")
+        self.heading_weight = float(heading_weight)
         self.cls_normalizer = cls_normalizer
         self.mean_gradient, self.box_gradient = mean_gradient, box_gradient
         self.object_weight, self.object_weight_cap = object_weight, int(object_weight_cap)
@@ -86,7 +96,8 @@ class LaserFlowLoss(nn.Module):
             curriculum: provides ``gt_scale(device)`` and ``step_weights(device)``, each (T+1,).
 
         Returns:
-            "total", "cls", "reg": scalars; "reg_t": (T+1,) unweighted regression loss per step.
+            "total", "cls", "reg", "heading": scalars; "reg_t": (T+1,) unweighted regression loss per step.
+            "heading" is computed (and logged) whatever its weight.
         """
         device = out.logits.device
         cls = focal_loss(out.logits, cls_target, batch.valid[:, 0], gamma=self.gamma, normalizer=self.cls_normalizer)
@@ -102,11 +113,15 @@ class LaserFlowLoss(nn.Module):
             mean_gradient=self.mean_gradient,
             box_gradient=self.box_gradient,
         )
-        return {"total": cls + self.lambda_reg * reg, "cls": cls, "reg": reg, "reg_t": reg_t}
+        heading = heading_vector_loss(out, batch, cls_target, self.object_weight, self.object_weight_cap)
+        total = cls + self.lambda_reg * reg
+        if self.heading_weight > 0:
+            total = total + self.heading_weight * heading
+        return {"total": total, "cls": cls, "reg": reg, "heading": heading, "reg_t": reg_t}
 
     def extra_repr(self) -> str:
         return (
             f"lambda_reg={self.lambda_reg}, gamma={self.gamma}, uncertainty={self.uncertainty}, "
             f"cls_normalizer={self.cls_normalizer}, object_weight={self.object_weight}, cap={self.object_weight_cap}, "
-            f"mean_gradient={self.mean_gradient}, box_gradient={self.box_gradient}"
+            f"mean_gradient={self.mean_gradient}, box_gradient={self.box_gradient}, heading_weight={self.heading_weight}"
         )

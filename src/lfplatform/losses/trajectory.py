@@ -91,6 +91,17 @@ def _check_inputs(out: HeadOutput, batch: Batch, cls_target: torch.Tensor, gt_sc
     return num_steps
 
 
+def object_pixel_weights(flat_object: torch.Tensor, num_slots: int, object_weight: str, cap: int) -> torch.Tensor:
+    """(P,) regression weight of each foreground pixel: 1 / n ("object"), 1 / max(n, cap) ("capped") or 1
+    ("pixel"), n the foreground pixel count of its object; flat_object (P,) indexes the B x N object slots."""
+    points_per_object = torch.bincount(flat_object, minlength=num_slots)[flat_object].to(torch.float32)
+    if object_weight == "object":
+        return 1.0 / points_per_object
+    if object_weight == "capped":
+        return 1.0 / points_per_object.clamp_min(float(cap))
+    return torch.ones_like(points_per_object)
+
+
 def trajectory_loss(
     out: HeadOutput,
     batch: Batch,
@@ -219,14 +230,8 @@ def trajectory_loss(
         per_dim = torch.abs(error.detach()) + gradient_only(torch.abs, part_errors(traj.centers, pred_dims, traj.yaw))
     per_point_step = per_dim.mean(dim=(2, 3))  # (P, T+1)
 
-    flat_object = b_idx * num_objects + obj
-    points_per_object = torch.bincount(flat_object, minlength=batch.boxes.shape[0] * num_objects)[flat_object]
-    if object_weight == "object":
-        per_pixel = 1.0 / points_per_object.to(per_point_step)
-    elif object_weight == "capped":
-        per_pixel = 1.0 / points_per_object.to(per_point_step).clamp_min(float(object_weight_cap))
-    else:
-        per_pixel = torch.ones_like(points_per_object, dtype=per_point_step.dtype)
+    per_pixel = object_pixel_weights(b_idx * num_objects + obj, batch.boxes.shape[0] * num_objects, object_weight,
+                                     object_weight_cap).to(per_point_step)
     weight = gt_valid.to(per_point_step) * per_pixel.unsqueeze(1)  # (P, T+1)
     objects_per_step = weight.sum(dim=0)  # (T+1,) weighted objects valid at each step
     loss_per_step = (weight * per_point_step).sum(dim=0)  # (T+1,) summed over objects

@@ -23,6 +23,7 @@ from lfplatform.registry import HEAD
 
 # Regression channel layout: log_dims (2), displacement (T+1, 2), rotation (T+1, 2), log-scale (T+1, 2).
 _PER_STEP_OUTPUTS = 3 * 2
+ROTATION_INITS = ("azimuth", "zero")
 
 
 class PredictionHead(nn.Module):
@@ -36,6 +37,11 @@ class PredictionHead(nn.Module):
             the background-dominated loss does not swamp early training.
         initial_dims: (length, width) in metres the dims output starts at (a typical passenger car).
         initial_scale: Laplace scale b in metres the log-scales start at.
+        rotation_init: what the t = 0 rotation output (cos 2 omega_0, sin 2 omega_0) starts at (the later steps'
+            increments start at (1, 0), no turn). ``azimuth``: (1, 0), every box along its point's ray. ``zero``:
+            (0, 0), so each pixel's heading starts wherever its small random weights point. The corner loss peaks
+            at 90 degrees of heading error (boxes are symmetric under a half turn), so with ``azimuth`` the pixels
+            of a car seen side-on start on that peak (see :mod:`lfplatform.losses.heading`).
 
     forward: features (B, F, H, W) -> HeadOutput with C = len(classes).
     """
@@ -50,6 +56,7 @@ class PredictionHead(nn.Module):
         prior_probability: float = 0.01,
         initial_dims: Sequence[float] = (4.5, 1.9),
         initial_scale: float = 1.0,
+        rotation_init: str = "azimuth",
     ) -> None:
         super().__init__()
         name = type(self).__name__
@@ -68,6 +75,10 @@ class PredictionHead(nn.Module):
             raise NetworkInputError(
                 f"{name}: initial_dims must be two positive metres (length, width) and initial_scale positive"
             )
+        if rotation_init not in ROTATION_INITS:
+            raise NetworkInputError(
+                f"{name}: rotation_init must be one of {', '.join(ROTATION_INITS)}, got {rotation_init!r}"
+            )
         self.class_branch = nn.Sequential(
             ConvBNReLU(in_channels, hidden_channels), nn.Conv2d(hidden_channels, len(self.classes), 1)
         )
@@ -75,9 +86,11 @@ class PredictionHead(nn.Module):
             ConvBNReLU(in_channels, hidden_channels),
             nn.Conv2d(hidden_channels, 2 + _PER_STEP_OUTPUTS * num_time_steps, 1),
         )
-        self._initialise(prior_probability, initial_dims, initial_scale)
+        self._initialise(prior_probability, initial_dims, initial_scale, rotation_init)
 
-    def _initialise(self, prior_probability: float, initial_dims: tuple[float, float], initial_scale: float) -> None:
+    def _initialise(
+        self, prior_probability: float, initial_dims: tuple[float, float], initial_scale: float, rotation_init: str
+    ) -> None:
         classifier, regressor = self.class_branch[-1], self.regression_branch[-1]
         for layer in (classifier, regressor):
             nn.init.normal_(layer.weight, std=0.01)
@@ -88,7 +101,9 @@ class PredictionHead(nn.Module):
             classifier.bias[1:] = math.log(prior_probability / (1.0 - num_foreground * prior_probability))
             regressor.bias[:2] = torch.log(torch.tensor(initial_dims))
             steps = regressor.bias[2:].view(3, self.num_time_steps, 2)  # displacement, rotation, log-scale
-            steps[1, :, 0] = 1.0  # (cos 2 omega, sin 2 omega) = (1, 0): no rotation w.r.t. the azimuth
+            steps[1, :, 0] = 1.0  # (cos 2 omega, sin 2 omega) = (1, 0): no rotation w.r.t. the azimuth / last step
+            if rotation_init == "zero":
+                steps[1, 0, 0] = 0.0
             steps[2] = math.log(initial_scale)
 
     def forward(self, features: torch.Tensor) -> HeadOutput:

@@ -32,8 +32,9 @@ PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("heading error of matched vehicles (deg)", ("val/vehicle/box_error/heading_deg",)),
     ("corner miscalibration", ("val/calibration/miscalibration_along", "val/calibration/miscalibration_cross")),
     ("pixel classifier (p >= 0.5)", ("val/pixels/precision", "val/pixels/recall")),
-    ("gradient norm on the shared layers", ("train/grad_norm_shared_cls", "train/grad_norm_shared_reg")),
-    ("loss", ("train/loss_cls", "train/loss_reg", "val/loss")),
+    ("gradient norm on the shared layers", ("train/grad_norm_shared_cls", "train/grad_norm_shared_reg",
+                                            "train/grad_norm_shared_heading")),
+    ("loss", ("train/loss_cls", "train/loss_reg", "train/loss_heading", "val/loss")),
 )
 
 

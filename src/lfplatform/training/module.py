@@ -198,6 +198,7 @@ class LaserFlowModule(L.LightningModule):
         self.log(f"{stage}/loss", losses["total"], prog_bar=True, **kwargs)
         self.log(f"{stage}/loss_cls", losses["cls"], **kwargs)
         self.log(f"{stage}/loss_reg", losses["reg"], **kwargs)
+        self.log(f"{stage}/loss_heading", losses["heading"], **kwargs)
         for t, value in enumerate(losses["reg_t"]):
             self.log(f"{stage}/loss_reg_t{t}", value, **kwargs)
 
@@ -218,11 +219,14 @@ class LaserFlowModule(L.LightningModule):
         return total
 
     def _log_shared_gradient_norms(self, losses: dict[str, torch.Tensor]) -> None:
-        """L2 norm of the gradient that each loss term (L_cls and lambda L_reg, as weighted in the total) sends
-        to the shared layers (fusion and backbone): which term drives the features. Two extra backward passes
-        through the shared layers, every ``diagnostics.grad_norm_every`` steps."""
+        """L2 norm of the gradient that each loss term (L_cls, lambda L_reg and, when it is on, the heading term,
+        as weighted in the total) sends to the shared layers (fusion and backbone): which term drives the
+        features. One extra backward pass per term through the shared layers, every
+        ``diagnostics.grad_norm_every`` steps."""
         shared = [p for module in (self.network.fusion, self.network.backbone) for p in module.parameters() if p.requires_grad]
         terms = {"cls": losses["cls"], "reg": self.loss.lambda_reg * losses["reg"]}
+        if self.loss.heading_weight > 0:
+            terms["heading"] = self.loss.heading_weight * losses["heading"]
         for name, term in terms.items():
             grads = torch.autograd.grad(term, shared, retain_graph=True, allow_unused=True)
             norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads if g is not None]))
