@@ -8,7 +8,11 @@ import math
 import pytest
 import torch
 
-from lfplatform.evaluation.localisation import best_detection_errors, localisation_report, main, summarise
+from lfplatform.data.batch import Batch
+from lfplatform.evaluation.localisation import (
+    best_detection_errors, localisation_report, main, pixel_heading_errors, summarise, summarise_pixel_headings,
+)
+from lfplatform.model.outputs import HeadOutput
 
 
 def frame():
@@ -52,6 +56,48 @@ def test_summary_bins_by_points():
     assert rows["6-29"]["share_iou_0.5"] == 0.0 and math.isnan(rows["6-29"]["median_heading_deg"])
 
 
+def test_pixel_heading_errors_bin_by_the_heading_relative_to_the_ray():
+    """Pixel 0 on a car seen end-on decodes 5 degrees off, pixel 1 on a car seen side-on 40 degrees off; pixel 2
+    is on a 3-point car (below LEVEL_1), pixel 3 is background."""
+    boxes = torch.zeros(1, 3, 2, 5)
+    boxes[0, :, :, 2:4] = torch.tensor([4.5, 1.9])
+    boxes[0, 0, :, :2] = torch.tensor([10.0, 0.0])  # heading 0 at azimuth 0: end-on
+    boxes[0, 1, :, :2] = torch.tensor([0.0, 12.0])  # heading 0 at azimuth 90 degrees: side-on
+    boxes[0, 2, :, :2] = torch.tensor([-20.0, 0.0])
+    points = torch.tensor([[9.0, 0.3, 0.0], [0.8, 11.0, 0.0], [-19.0, 0.2, 0.0], [5.0, -5.0, 0.0]])
+    xyz = torch.zeros(1, 1, 1, 4, 3)
+    xyz[0, 0, 0] = points
+    errors_deg = (5.0, 40.0, 0.0, 0.0)
+    rotation = torch.zeros(1, 2, 2, 1, 4)
+    rotation[:, 1, 0] = 1.0
+    for k, (point, error) in enumerate(zip(points, errors_deg)):
+        relative = float(boxes[0, min(k, 2), 0, 4]) - math.atan2(float(point[1]), float(point[0])) + math.radians(error)
+        rotation[0, 0, :, 0, k] = torch.tensor([math.cos(2 * relative), math.sin(2 * relative)])
+    batch = Batch(images=torch.zeros(1, 1, 3, 1, 4), xyz=xyz, valid=torch.ones(1, 1, 1, 4, dtype=torch.bool),
+                  sweep_to_current=torch.eye(4).expand(1, 1, 4, 4).clone(), cls=torch.tensor([[[1, 1, 1, 0]]]),
+                  obj_index=torch.tensor([[[0, 1, 2, -1]]]), boxes=boxes, box_valid=torch.ones(1, 3, 2, dtype=torch.bool),
+                  box_class=torch.ones(1, 3, dtype=torch.long), box_points=torch.tensor([[40, 40, 3]]))
+    out = HeadOutput(logits=torch.zeros(1, 2, 1, 4), log_dims=torch.zeros(1, 2, 1, 4),
+                     displacement=torch.zeros(1, 2, 2, 1, 4), rotation=rotation, log_scale=torch.zeros(1, 2, 2, 1, 4))
+    relative, error = pixel_heading_errors(out, batch, batch.cls, label=1, min_points=6)
+    expected_relative = [abs(math.atan2(0.3, 9.0)), math.pi / 2 - abs(math.atan2(0.8, 11.0))]
+    assert relative.tolist() == pytest.approx(expected_relative, abs=1e-6)
+    assert torch.rad2deg(error).tolist() == pytest.approx([5.0, 40.0], abs=1e-4)
+    rows = {row["relative_heading_deg"]: row for row in summarise_pixel_headings(relative, error)}
+    assert set(rows) == {"0-15", "75-90", "all"}
+    assert rows["75-90"]["median_error_deg"] == pytest.approx(40.0, abs=1e-4) and rows["75-90"]["share"] == 0.5
+    assert rows["all"]["pixels"] == 2 and rows["all"]["share_over_30deg"] == 0.5
+
+
+def test_pixel_heading_summary_closes_the_last_bin():
+    relative = torch.deg2rad(torch.tensor([5.0, 20.0, 89.0, 90.0], dtype=torch.float64))
+    error = torch.deg2rad(torch.tensor([1.0, 2.0, 3.0, 50.0], dtype=torch.float64))
+    rows = {row["relative_heading_deg"]: row for row in summarise_pixel_headings(relative, error)}
+    assert [rows[name]["pixels"] for name in ("0-15", "15-30", "75-90", "all")] == [1, 1, 2, 4]
+    assert rows["75-90"]["median_error_deg"] == pytest.approx(3.0)  # torch's median: the lower middle value
+    assert rows["75-90"]["share_over_30deg"] == 0.5 and rows["all"]["share_over_30deg"] == 0.25
+
+
 def test_report_of_a_trained_checkpoint(trained_checkpoint, tmp_path, capsys):
     path, module, _ = trained_checkpoint
     report = localisation_report(path, bandwidths=(1.0, 2.0), scores=("probability", "localised"))
@@ -65,7 +111,9 @@ def test_report_of_a_trained_checkpoint(trained_checkpoint, tmp_path, capsys):
     out = tmp_path / "report.json"
     assert main([str(path), "--json", str(out)]) == 0
     assert json.loads(out.read_text())["class"] == "vehicle"
-    assert "reachable recall" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "reachable recall" in printed and "relative to its ray" in printed
+    assert report["pixel_heading"][-1]["relative_heading_deg"] == "all" and report["pixel_heading"][-1]["pixels"] > 0
 
 
 def test_bad_arguments_get_one_line_errors(tmp_path, trained_checkpoint, capsys):

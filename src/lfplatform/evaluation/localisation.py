@@ -10,6 +10,8 @@ For one class and difficulty level (LEVEL_1: more than 5 points by default), ove
 - for every object, its best detection (highest IoU, not the matched one) and that detection's errors: centre
   distance, heading modulo 180 degrees, signed length and width;
 - the same, binned by LiDAR points in the box at t = 0, which separates sparse far objects from dense near ones;
+- the t = 0 heading that each of the objects' pixels decodes, its error binned by the true heading relative to
+  the pixel's ray (what the head predicts, modulo a half turn): end-on cars (0 degrees) against side-on ones (90);
 - optionally AP at the strictest IoU for other decoder settings, every combination of the mean-shift bandwidths
   and the ranking scores given (``model.postprocess.bandwidth`` / ``score``), the network run once.
 
@@ -33,6 +35,7 @@ from lfplatform.metrics.ap import BEVAveragePrecision
 
 IOU_THRESHOLDS = (0.3, 0.5, 0.7)
 POINT_BINS = (6, 30, 100, 300)
+RELATIVE_HEADING_BINS_DEG = (0, 15, 30, 45, 60, 75, 90)
 
 
 def best_detection_errors(
@@ -104,6 +107,60 @@ def summarise(errors: dict[str, torch.Tensor], bins: Sequence[int] = POINT_BINS)
     return rows
 
 
+def pixel_heading_errors(out: Any, batch: Any, pixel_label: torch.Tensor, label: int, min_points: int
+                         ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The t = 0 heading each pixel of a kept object decodes, against its object's box.
+
+    Args:
+        out: the network's HeadOutput for the batch.
+        batch: its Batch (xyz, valid, obj_index (B, H, W), boxes, box_valid, box_points).
+        pixel_label: (B, H, W) head-class index of each pixel (``module.class_lookup[batch.cls]``).
+        label, min_points: the class and the fewest points in the box at t = 0.
+
+    Returns:
+        relative (P,): the true heading relative to the pixel's ray, modulo a half turn, in [0, pi/2];
+        error (P,): the decoded heading's error, modulo a half turn, in [0, pi/2]. Radians, float64.
+    """
+    from lfplatform.geometry.projection import spherical_coordinates
+    from lfplatform.geometry.trajectories import decode_trajectories, wrap_half_turn
+
+    pixels = batch.valid[:, 0] & (pixel_label == label) & (batch.obj_index >= 0)
+    b, row, col = torch.nonzero(pixels, as_tuple=True)
+    obj = batch.obj_index[b, row, col]
+    keep = (batch.box_points[b, obj] >= min_points) & batch.box_valid[b, obj, 0]
+    b, row, col, obj = b[keep], row[keep], col[keep], obj[keep]
+    xyz = batch.xyz[b, 0, row, col].to(torch.float64)
+    _, azimuth, _ = spherical_coordinates(xyz)
+    outputs = {name: value.to(torch.float64) for name, value in out.at_pixels(b, row, col).items()}
+    decoded = decode_trajectories(xyz[:, :2], azimuth, outputs["log_dims"], outputs["displacement"],
+                                  outputs["rotation"], outputs["log_scale"])
+    truth = batch.boxes[b, obj, 0, 4].to(torch.float64)
+    return wrap_half_turn(truth - azimuth).abs(), wrap_half_turn(decoded.yaw[:, 0] - truth).abs()
+
+
+def summarise_pixel_headings(relative: torch.Tensor, error: torch.Tensor,
+                             edges_deg: Sequence[float] = RELATIVE_HEADING_BINS_DEG) -> list[dict[str, Any]]:
+    """Rows per bin [edges[i], edges[i+1]) of the relative heading (the last one closed), then one for all
+    pixels: pixel count, share, median / 75th / 90th percentile error (degrees) and the share beyond 30."""
+    relative_deg, error_deg = torch.rad2deg(relative), torch.rad2deg(error)
+    groups = []
+    for i, (lo, hi) in enumerate(zip(edges_deg[:-1], edges_deg[1:])):
+        upper = relative_deg <= hi if i == len(edges_deg) - 2 else relative_deg < hi
+        groups.append((f"{lo:g}-{hi:g}", (relative_deg >= lo) & upper))
+    groups.append(("all", torch.ones_like(relative_deg, dtype=torch.bool)))
+    rows = []
+    for name, mine in groups:
+        if not bool(mine.any()):
+            continue
+        mine_error = error_deg[mine]
+        rows.append({
+            "relative_heading_deg": name, "pixels": int(mine.sum()), "share": float(mine.double().mean()),
+            "median_error_deg": float(mine_error.median()), "q75_error_deg": float(mine_error.quantile(0.75)),
+            "q90_error_deg": float(mine_error.quantile(0.9)), "share_over_30deg": float((mine_error > 30).double().mean()),
+        })  # fmt: skip
+    return rows
+
+
 def average_precisions(
     detections: Sequence[dict[str, torch.Tensor]], targets: Sequence[dict[str, torch.Tensor]], class_name: str,
     classes: Sequence[str], min_points: int, thresholds: Sequence[float] = IOU_THRESHOLDS,
@@ -129,6 +186,13 @@ def format_report(report: dict[str, Any]) -> str:
     lines.append(" ".join(f"{name:>13}" for name in header))
     for row in report["bins"]:
         lines.append(" ".join(f"{row[name]:>13}" if isinstance(row[name], (int, str)) else f"{row[name]:13.3f}"
+                              for name in header))
+    lines.append("t = 0 heading of each object pixel, by the true heading relative to its ray (degrees):")
+    header = ("relative_heading_deg", "pixels", "share", "median_error_deg", "q75_error_deg", "q90_error_deg",
+              "share_over_30deg")
+    lines.append(" ".join(f"{name:>20}" for name in header))
+    for row in report["pixel_heading"]:
+        lines.append(" ".join(f"{row[name]:>20}" if isinstance(row[name], (int, str)) else f"{row[name]:20.3f}"
                               for name in header))
     for variant in report.get("variants", []):
         lines.append(f"bandwidth {variant['bandwidth']:g} m, score {variant['score']}: AP at "
@@ -157,11 +221,16 @@ def localisation_report(
         raise UserError(f"--split {split}: use val (for choosing anything) or test")
     datamodule.setup("validate" if split == "val" else "test")
     loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
-    outputs, targets = [], []
+    outputs, targets, relative, heading_error = [], [], [], []
     with torch.no_grad():
         for batch in loader:
-            outputs.append((module.network(batch), batch))
+            out = module.network(batch)
+            outputs.append((out, batch))
             targets += module.frame_targets(batch)
+            pixel_relative, pixel_error = pixel_heading_errors(out, batch, module.class_lookup[batch.cls], label,
+                                                               min_points)
+            relative.append(pixel_relative)
+            heading_error.append(pixel_error)
     detections = [frame for out, batch in outputs for frame in module.detect(out, batch)]
     errors = best_detection_errors(detections, targets, label, min_points)
     ap = average_precisions(detections, targets, class_name, classes, min_points)
@@ -171,6 +240,7 @@ def localisation_report(
         "reachable_recall": {t: float((errors["iou"] >= t).double().mean()) if errors["iou"].numel() else math.nan
                              for t in ap},
         "bins": summarise(errors), "decoder": dict(module.postprocess_cfg),
+        "pixel_heading": summarise_pixel_headings(torch.cat(relative), torch.cat(heading_error)),
     }  # fmt: skip
     if bandwidths or scores:
         chosen = dict(module.postprocess_cfg)
