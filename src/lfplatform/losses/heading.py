@@ -2,16 +2,16 @@
 
 The corner loss is a function of the decoded heading phi_0 = theta + 1/2 atan2(w^y_0, w^x_0) only, and boxes are
 symmetric under a half turn, so it peaks at 90 degrees of heading error in a ridge: a pixel just short of it is
-turned one way, a pixel just past it the other way. The head's rotation output starts along the ray
-(``head.rotation_init``), so the pixels of cars seen side-on all start on that ridge, and as they look alike
-to the network, whose weights they share, their opposite pushes cancel. This term regresses the rotation output
-itself onto the truth's doubled-angle vector with an L1 loss,
+turned one way, a pixel just past it the other way. Cars seen side-on look alike to the network, so through the
+weights their pixels share those opposite pushes cancel (and with ``head.rotation_init=azimuth`` such pixels
+start on the ridge). This term regresses the rotation output itself onto the truth's doubled-angle vector with
+an L1 loss,
 
     l = (|w^x_0 - cos 2 omega*| + |w^y_0 - sin 2 omega*|) / 2,    omega* = phi*_0 - theta (modulo a half turn),
 
 in which both sides of the ridge have the same target, (-1, 0) for a car at right angles to the ray: its
-gradient points from the output straight at the target, through the origin when the two are opposite. Its
-minimum is the corner loss's (the true heading), and it keeps |w_0| near 1, where atan2 is well conditioned.
+gradient pulls the output towards the target, through the origin when the two are opposite. Its minimum is the
+corner loss's (the true heading), and it keeps |w_0| near 1, where atan2 is well conditioned.
 """
 
 from __future__ import annotations
