@@ -54,7 +54,7 @@ def heading_vector_loss(
     relative = wrap_half_turn(batch.boxes[b_idx, obj, 0, 4].float() - azimuth)
     target = torch.stack([torch.cos(2.0 * relative), torch.sin(2.0 * relative)], dim=-1)
     weight = object_pixel_weights(b_idx * num_objects + obj, batch.boxes.shape[0] * num_objects, object_weight,
-                                  object_weight_cap).to(rotation)
+                                  object_weight_cap, rotation.dtype)
     weight = weight * batch.box_valid[b_idx, obj, 0].to(rotation)
     per_pixel = (rotation - target).abs().mean(dim=-1)
     return (weight * per_pixel).sum() / weight.sum().clamp_min(1.0)

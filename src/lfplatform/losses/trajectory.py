@@ -91,10 +91,11 @@ def _check_inputs(out: HeadOutput, batch: Batch, cls_target: torch.Tensor, gt_sc
     return num_steps
 
 
-def object_pixel_weights(flat_object: torch.Tensor, num_slots: int, object_weight: str, cap: int) -> torch.Tensor:
+def object_pixel_weights(flat_object: torch.Tensor, num_slots: int, object_weight: str, cap: int,
+                         dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """(P,) regression weight of each foreground pixel: 1 / n ("object"), 1 / max(n, cap) ("capped") or 1
     ("pixel"), n the foreground pixel count of its object; flat_object (P,) indexes the B x N object slots."""
-    points_per_object = torch.bincount(flat_object, minlength=num_slots)[flat_object].to(torch.float32)
+    points_per_object = torch.bincount(flat_object, minlength=num_slots)[flat_object].to(dtype)
     if object_weight == "object":
         return 1.0 / points_per_object
     if object_weight == "capped":
@@ -231,7 +232,7 @@ def trajectory_loss(
     per_point_step = per_dim.mean(dim=(2, 3))  # (P, T+1)
 
     per_pixel = object_pixel_weights(b_idx * num_objects + obj, batch.boxes.shape[0] * num_objects, object_weight,
-                                     object_weight_cap).to(per_point_step)
+                                     object_weight_cap, per_point_step.dtype)
     weight = gt_valid.to(per_point_step) * per_pixel.unsqueeze(1)  # (P, T+1)
     objects_per_step = weight.sum(dim=0)  # (T+1,) weighted objects valid at each step
     loss_per_step = (weight * per_point_step).sum(dim=0)  # (T+1,) summed over objects
