@@ -352,6 +352,34 @@ def test_runner_skips_finished_steps_resumes_fits_and_gates_evaluation_rows(tmp_
     assert lock_holder(root) is None
 
 
+KILLED_RUNNER = """\
+import sys, time
+from pathlib import Path
+from lfplatform.study import runner
+runner.PYTHON_CLI = [sys.executable, "-c", "import time; time.sleep(60)"]
+runner.TIMING_FLUSH_SECONDS = 0.2
+root = Path(sys.argv[1])
+runner._run_step([], root, "fit", runner.StudyLock(root))
+"""
+
+
+def test_a_runner_killed_outright_leaves_the_fit_time_spent_so_far(tmp_path):
+    script = tmp_path / "killed_runner.py"
+    script.write_text(KILLED_RUNNER)
+    process = subprocess.Popen([sys.executable, str(script), str(tmp_path)], start_new_session=True)
+    timing = tmp_path / "timing.json"
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline and not (timing.is_file() and json.loads(timing.read_text())["fit_seconds"] > 1.0):
+            time.sleep(0.1)
+    finally:
+        os.killpg(process.pid, 9)  # SIGKILL: no handler, no finally clause runs
+        process.wait()
+    seconds = json.loads(timing.read_text())["fit_seconds"]
+    assert 1.0 < seconds < 60.0
+    assert (tmp_path / "fit.log").read_text().startswith("\n$ lfplatform")
+
+
 # ------------------------------------------------------------------------------------------------ end to end
 
 TINY_STUDY = """\

@@ -31,6 +31,7 @@ from lfplatform.atomic_files import write_text_atomic
 from lfplatform.study.definition import Row, Study
 
 PYTHON_CLI = [sys.executable, "-m", "lfplatform.cli"]
+TIMING_FLUSH_SECONDS = 60.0  # how often a running step's wall time is added to timing.json
 
 
 class StudyBusyError(RuntimeError):
@@ -173,8 +174,17 @@ def _add_timing(directory: Path, stage: str, seconds: float) -> None:
 
 def _run_step(arguments: list[str], directory: Path, stage: str, lock: StudyLock) -> int:
     """Run one lfplatform command with its output appended to ``<directory>/<stage>.log`` and its wall time
-    added to ``timing.json`` (also when this runner is stopped, which stops the command too)."""
-    started = time.perf_counter()
+    added to ``timing.json``: every ``TIMING_FLUSH_SECONDS`` while it runs (so that a runner killed outright, as
+    at the end of a login session, leaves the time spent so far), and when it ends or this runner is stopped
+    (which stops the command too)."""
+    counted = time.perf_counter()
+
+    def count_elapsed() -> None:
+        nonlocal counted
+        now = time.perf_counter()
+        _add_timing(directory, stage, now - counted)
+        counted = now
+
     try:
         with open(directory / f"{stage}.log", "a", encoding="utf-8") as log:
             log.write(f"\n$ lfplatform {' '.join(arguments)}\n")
@@ -182,7 +192,11 @@ def _run_step(arguments: list[str], directory: Path, stage: str, lock: StudyLock
             child = subprocess.Popen(PYTHON_CLI + arguments, stdout=log, stderr=subprocess.STDOUT,
                                      stdin=subprocess.DEVNULL, pass_fds=(lock.descriptor,))
             try:
-                return child.wait()
+                while True:
+                    try:
+                        return child.wait(timeout=TIMING_FLUSH_SECONDS)
+                    except subprocess.TimeoutExpired:
+                        count_elapsed()
             finally:
                 if child.poll() is None:
                     child.terminate()
@@ -191,7 +205,7 @@ def _run_step(arguments: list[str], directory: Path, stage: str, lock: StudyLock
                     except subprocess.TimeoutExpired:
                         child.kill()
     finally:
-        _add_timing(directory, stage, time.perf_counter() - started)
+        count_elapsed()
 
 
 def dashboard_arguments(study: Study, row: Row, seed: int, stage: str) -> list[str]:
