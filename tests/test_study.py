@@ -286,11 +286,14 @@ def test_status_states_and_the_lock(tmp_path):
 
 
 STUB_CLI = """\
-import json, os, sys
+import json, os, sys, time
 from pathlib import Path
 command, arguments = sys.argv[1], sys.argv[2:]
 run_dir = Path(next(a.split("=", 1)[1] for a in arguments if a.startswith("hydra.run.dir=")))
 print("args:", " ".join(arguments))
+started = time.time()
+time.sleep(float(os.environ.get("STUB_SECONDS", "0")))
+print("span:", started, time.time(), flush=True)
 if command == "fit":
     (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
     (run_dir / "checkpoints" / "last.ckpt").write_text("weights")
@@ -339,7 +342,7 @@ def test_runner_skips_finished_steps_resumes_fits_and_gates_evaluation_rows(tmp_
     assert messages[0] == "[1/3] a/seed0: done, skipped"
     assert messages[1].startswith("[2/3] b/seed0: resuming")
     fit_log = (seed_directory(root, "b", 0) / "fit.log").read_text()
-    resumed = fit_log.strip().splitlines()[-1]
+    resumed = [line for line in fit_log.splitlines() if line.startswith("args:")][-1]
     assert resumed.endswith(f"ckpt_path={seed_directory(root, 'b', 0) / 'fit' / 'checkpoints' / 'last.ckpt'}")
     assert "+fusion=early logger=csv seed=0" in resumed
     # The evaluation row tests b's checkpoint with b's overrides, then its own.
@@ -352,6 +355,36 @@ def test_runner_skips_finished_steps_resumes_fits_and_gates_evaluation_rows(tmp_
     assert lock_holder(root) is None
 
 
+def _spans(log: Path) -> list[tuple[float, float]]:
+    return [tuple(map(float, line.split()[1:])) for line in log.read_text().splitlines() if line.startswith("span:")]
+
+
+def test_runner_runs_jobs_side_by_side_and_an_evaluation_row_after_its_fit(tmp_path, monkeypatch):
+    from lfplatform.study import runner
+
+    stub = tmp_path / "stub_cli.py"
+    stub.write_text(STUB_CLI)
+    monkeypatch.setattr(runner, "PYTHON_CLI", [sys.executable, str(stub)])
+    monkeypatch.setenv("STUB_SECONDS", "1.0")
+    monkeypatch.setenv("STUB_FAIL_FIT", "")
+    study = load_study(str(_write(tmp_path, RUNNER_STUDY)))
+    root = tmp_path / "out"
+    messages: list[str] = []
+    assert runner.run_study(study, root, ["logger=csv"], seeds=[0], jobs=2, echo=messages.append) == []
+    assert sorted(m.split(": ", 1)[1] for m in messages if m.endswith("done")) == ["done"] * 3
+
+    (a_fit,), (b_fit,) = (_spans(seed_directory(root, key, 0) / "fit.log") for key in ("a", "b"))
+    assert a_fit[0] < b_fit[1] and b_fit[0] < a_fit[1]  # the two fits overlapped
+    (z_test,) = _spans(seed_directory(root, "z", 0) / "test.log")
+    assert z_test[0] >= b_fit[1]  # z tests b's checkpoint: it waited for b's fit
+    threads = max(1, (os.cpu_count() or 1) // 2)
+    fit_command = (seed_directory(root, "a", 0) / "fit.log").read_text()
+    assert f"trainer.runtime.intra_op_threads={threads} logger=csv seed=0" in fit_command  # the user's override wins
+
+    with pytest.raises(ValueError, match="jobs must be >= 1, got 0"):
+        runner.run_study(study, root, seeds=[0], jobs=0)
+
+
 KILLED_RUNNER = """\
 import sys, time
 from pathlib import Path
@@ -359,7 +392,9 @@ from lfplatform.study import runner
 runner.PYTHON_CLI = [sys.executable, "-c", "import time; time.sleep(60)"]
 runner.TIMING_FLUSH_SECONDS = 0.2
 root = Path(sys.argv[1])
-runner._run_step([], root, "fit", runner.StudyLock(root))
+step = runner.RunningStep([], root, "fit", runner.StudyLock(root))
+while step.poll() is None:
+    time.sleep(0.05)
 """
 
 
@@ -444,6 +479,7 @@ def test_ablate_rejects_bad_options_in_one_line(tmp_path, dataset_cache):
         (["ablate", "--study", "nope"], "unknown study 'nope'"),
         (["ablate", "--seeds", "7"], "--seeds: [7] not in the study"),
         (["ablate", "--rows", "zero_motion"], "'zero_motion' tests the checkpoint of 'proposed'; include it too"),
+        (["ablate", "--jobs", "0"], "--jobs must be a whole number >= 1, got 0"),
     ]:
         result = run_cli(args + ["--output", str(tmp_path / "o")], tmp_path, dataset_cache)
         assert result.returncode == 2

@@ -27,6 +27,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--report-to", type=Path, default=None, help="markdown report (default: <output>/results.md)")
     p.add_argument("--seeds", default=None, help="comma-separated subset of the study's seeds")
     p.add_argument("--rows", default=None, help="comma-separated subset of the study's rows")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="runs trained side by side (default 1); with more, each gets cores/jobs intra-op threads "
+                        "(trainer.runtime.intra_op_threads, unless you set it)")
     p.add_argument("--background", action="store_true",
                    help="start detached; output goes to <output>/ablate.log (rerun without it to resume in front)")
     p.add_argument("--status", action="store_true", help="list every run's state and exit")
@@ -65,6 +68,8 @@ def main(argv: list[str]) -> int:
         study = load_study(args.study)
         seeds = _subset(args.seeds, study.seeds, "seeds", int)
         rows = _subset(args.rows, list(study.rows), "rows")
+        if args.jobs < 1:
+            raise StudyDefinitionError(f"--jobs must be a whole number >= 1, got {args.jobs}")
         for row in rows or []:
             evaluated = study.rows[row].evaluate
             if evaluated and evaluated not in rows:
@@ -92,7 +97,8 @@ def main(argv: list[str]) -> int:
                   f"follow it with `tail -f {root / 'ablate.log'}`, check it with `lfplatform ablate --status"
                   f"{'' if args.study == 'simbench' else ' --study ' + args.study} --output {root}`")
             return 0
-        failures = [] if args.report_only else run_study(study, root, args.overrides, seeds=seeds, rows=rows)
+        failures = [] if args.report_only else run_study(study, root, args.overrides, seeds=seeds, rows=rows,
+                                                                 jobs=args.jobs)
         path, dashboards = write_report(study, root, report, logger=logger)
         print(f"report written to {path}; its tables went to {dashboards} dashboard(s) of logger={logger} "
               f"in {root / 'report'}", flush=True)

@@ -32,6 +32,7 @@ from lfplatform.study.definition import Row, Study
 
 PYTHON_CLI = [sys.executable, "-m", "lfplatform.cli"]
 TIMING_FLUSH_SECONDS = 60.0  # how often a running step's wall time is added to timing.json
+POLL_SECONDS = 0.2  # how often the runner looks at its running steps
 
 
 class StudyBusyError(RuntimeError):
@@ -172,40 +173,47 @@ def _add_timing(directory: Path, stage: str, seconds: float) -> None:
     write_text_atomic(path, json.dumps(timing, indent=2) + "\n")
 
 
-def _run_step(arguments: list[str], directory: Path, stage: str, lock: StudyLock) -> int:
-    """Run one lfplatform command with its output appended to ``<directory>/<stage>.log`` and its wall time
-    added to ``timing.json``: every ``TIMING_FLUSH_SECONDS`` while it runs (so that a runner killed outright, as
-    at the end of a login session, leaves the time spent so far), and when it ends or this runner is stopped
-    (which stops the command too)."""
-    counted = time.perf_counter()
+class RunningStep:
+    """One lfplatform command of a run (its fit or its test), started at once, with its output appended to
+    ``<directory>/<stage>.log`` and its wall time added to ``timing.json``: every ``TIMING_FLUSH_SECONDS`` while
+    it runs (so that a runner killed outright, as at the end of a login session, leaves the time spent so far),
+    and when it ends or is stopped."""
 
-    def count_elapsed() -> None:
-        nonlocal counted
+    def __init__(self, arguments: list[str], directory: Path, stage: str, lock: StudyLock) -> None:
+        self.directory, self.stage = directory, stage
+        self.counted = time.perf_counter()
+        self.log = open(directory / f"{stage}.log", "a", encoding="utf-8")
+        self.log.write(f"\n$ lfplatform {' '.join(arguments)}\n")
+        self.log.flush()
+        self.child = subprocess.Popen(PYTHON_CLI + arguments, stdout=self.log, stderr=subprocess.STDOUT,
+                                      stdin=subprocess.DEVNULL, pass_fds=(lock.descriptor,))
+
+    def _count_elapsed(self) -> None:
         now = time.perf_counter()
-        _add_timing(directory, stage, now - counted)
-        counted = now
+        _add_timing(self.directory, self.stage, now - self.counted)
+        self.counted = now
 
-    try:
-        with open(directory / f"{stage}.log", "a", encoding="utf-8") as log:
-            log.write(f"\n$ lfplatform {' '.join(arguments)}\n")
-            log.flush()
-            child = subprocess.Popen(PYTHON_CLI + arguments, stdout=log, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, pass_fds=(lock.descriptor,))
+    def poll(self) -> int | None:
+        """The command's exit status once it has ended, else None."""
+        code = self.child.poll()
+        if code is not None:
+            self._count_elapsed()
+            self.log.close()
+        elif time.perf_counter() - self.counted >= TIMING_FLUSH_SECONDS:
+            self._count_elapsed()
+        return code
+
+    def stop(self) -> None:
+        if self.child.poll() is None:
+            self.child.terminate()
             try:
-                while True:
-                    try:
-                        return child.wait(timeout=TIMING_FLUSH_SECONDS)
-                    except subprocess.TimeoutExpired:
-                        count_elapsed()
-            finally:
-                if child.poll() is None:
-                    child.terminate()
-                    try:
-                        child.wait(timeout=30)
-                    except subprocess.TimeoutExpired:
-                        child.kill()
-    finally:
-        count_elapsed()
+                self.child.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.child.kill()
+                self.child.wait()
+        if not self.log.closed:
+            self._count_elapsed()
+            self.log.close()
 
 
 def dashboard_arguments(study: Study, row: Row, seed: int, stage: str) -> list[str]:
@@ -237,6 +245,12 @@ def test_arguments(study: Study, row: Row, seed: int, root: Path, extra: list[st
             f"ckpt_path={checkpoint_of(root, row, seed)}", *dashboard_arguments(study, row, seed, "test")]
 
 
+def threads_per_job(jobs: int) -> list[str]:
+    """The intra-op thread count that keeps ``jobs`` trainings side by side from oversubscribing the cores (each
+    would otherwise take one thread per core), as an override placed before the user's own."""
+    return [] if jobs == 1 else [f"trainer.runtime.intra_op_threads={max(1, (os.cpu_count() or 1) // jobs)}"]
+
+
 def run_study(
     study: Study,
     root: Path,
@@ -244,52 +258,88 @@ def run_study(
     *,
     seeds: Iterable[int] | None = None,
     rows: Iterable[str] | None = None,
+    jobs: int = 1,
     echo: Callable[[str], None] = print,
 ) -> list[str]:
-    """Fit and test every (seed, row) not finished yet; returns the failed runs as "row/seed<k> ... (log)".
+    """Fit and test every (seed, row) not finished yet, ``jobs`` runs at a time; returns the failed runs as
+    "row/seed<k> ... (log)".
 
-    A failed fit leaves its row's test, and the rows that evaluate its checkpoint, for a later rerun; the other
+    Runs start in run order; a row that evaluates another row's checkpoint waits until that fit has ended. A
+    failed fit leaves its row's test, and the rows that evaluate its checkpoint, for a later rerun; the other
     rows go on.
     """
-    extra = list(extra or [])
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    extra = [*threads_per_job(jobs), *(extra or [])]
     failures: list[str] = []
     lock = StudyLock(root)
     previous = signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    plan = run_order(study, seeds, rows)
+    waiting = list(enumerate(plan, start=1))
+    active: dict[tuple[int, str], tuple[int, RunningStep]] = {}  # (seed, row) -> (number, its running step)
+
+    def say(number: int, seed: int, key: str, message: str) -> None:
+        echo(f"[{number}/{len(plan)}] {key}/seed{seed}: {message}")
+
+    def waits_for_a_fit(seed: int, key: str) -> bool:
+        trained_row = study.rows[key].evaluate
+        return trained_row is not None and ((seed, trained_row) in active or
+                                            any(item == (seed, trained_row) for _, item in waiting))
+
+    def start_test(number: int, seed: int, key: str) -> None:
+        row, directory = study.rows[key], seed_directory(root, key, seed)
+        trained_row = row.evaluate or key
+        if not fit_finished(root, trained_row, seed):
+            failures.append(f"{key}/seed{seed} test (the fit of {trained_row}/seed{seed} has not finished)")
+            say(number, seed, key, f"not tested: the fit of {trained_row}/seed{seed} has not finished")
+            return
+        say(number, seed, key, f"testing (log {directory / 'test.log'})")
+        active[(seed, key)] = (number, RunningStep(test_arguments(study, row, seed, root, extra), directory, "test", lock))
+
+    def start(number: int, seed: int, key: str) -> None:
+        row, directory = study.rows[key], seed_directory(root, key, seed)
+        directory.mkdir(parents=True, exist_ok=True)
+        if test_finished(root, key, seed):
+            say(number, seed, key, "done, skipped")
+        elif row.trained and not fit_finished(root, key, seed):
+            resuming = checkpoint_of(root, row, seed).is_file()
+            say(number, seed, key, f"{'resuming' if resuming else 'training'} (log {directory / 'fit.log'})")
+            active[(seed, key)] = (number, RunningStep(fit_arguments(study, row, seed, root, extra), directory, "fit", lock))
+        else:
+            start_test(number, seed, key)
+
+    def step_ended(number: int, seed: int, key: str, step: RunningStep, code: int) -> None:
+        directory = seed_directory(root, key, seed)
+        del active[(seed, key)]
+        if step.stage == "fit":
+            if code != 0 or not fit_finished(root, key, seed):
+                failures.append(f"{key}/seed{seed} fit (exit {code}, see {directory / 'fit.log'})")
+                say(number, seed, key, f"fit FAILED (exit {code}); see {directory / 'fit.log'}")
+            else:
+                start_test(number, seed, key)
+        elif code != 0 or not test_finished(root, key, seed):
+            failures.append(f"{key}/seed{seed} test (exit {code}, see {directory / 'test.log'})")
+            say(number, seed, key, f"test FAILED (exit {code}); see {directory / 'test.log'}")
+        else:
+            say(number, seed, key, "done")
+
     try:
         record_invocation(root, study, ["lfplatform", *sys.argv[1:]])
-        plan = run_order(study, seeds, rows)
-        for number, (seed, key) in enumerate(plan, start=1):
-            row, name = study.rows[key], f"{key}/seed{seed}"
-            directory = seed_directory(root, key, seed)
-            directory.mkdir(parents=True, exist_ok=True)
-
-            def say(message: str) -> None:
-                echo(f"[{number}/{len(plan)}] {name}: {message}")
-
-            if test_finished(root, key, seed):
-                say("done, skipped")
+        while waiting or active:
+            ready = [entry for entry in waiting if not waits_for_a_fit(*entry[1])]
+            if len(active) < jobs and ready:
+                waiting.remove(ready[0])
+                number, (seed, key) = ready[0]
+                start(number, seed, key)
                 continue
-            if row.trained and not fit_finished(root, key, seed):
-                resuming = checkpoint_of(root, row, seed).is_file()
-                say(f"{'resuming' if resuming else 'training'} (log {directory / 'fit.log'})")
-                code = _run_step(fit_arguments(study, row, seed, root, extra), directory, "fit", lock)
-                if code != 0 or not fit_finished(root, key, seed):
-                    failures.append(f"{name} fit (exit {code}, see {directory / 'fit.log'})")
-                    say(f"fit FAILED (exit {code}); see {directory / 'fit.log'}")
-                    continue
-            trained_row = row.evaluate or key
-            if not fit_finished(root, trained_row, seed):
-                failures.append(f"{name} test (the fit of {trained_row}/seed{seed} has not finished)")
-                say(f"not tested: the fit of {trained_row}/seed{seed} has not finished")
-                continue
-            say(f"testing (log {directory / 'test.log'})")
-            code = _run_step(test_arguments(study, row, seed, root, extra), directory, "test", lock)
-            if code != 0 or not test_finished(root, key, seed):
-                failures.append(f"{name} test (exit {code}, see {directory / 'test.log'})")
-                say(f"test FAILED (exit {code}); see {directory / 'test.log'}")
-            else:
-                say("done")
+            for (seed, key), (number, step) in list(active.items()):
+                code = step.poll()
+                if code is not None:
+                    step_ended(number, seed, key, step, code)
+            time.sleep(POLL_SECONDS)
     finally:
+        for _, step in active.values():
+            step.stop()
         signal.signal(signal.SIGTERM, previous)
         lock.release()
     return failures

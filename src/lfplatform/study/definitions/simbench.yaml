@@ -1,16 +1,18 @@
 # The paper's ablations (Tables III and IV), its multi-class table (Table V) and calibration figure on the CPU
 # benchmark data=simbench (version 2), with the CPU recipe (model/loss=cpu, mean_gradient=equalised): 8 trained
 # models x 3 seeds.
-# Per-row budget: 450 steps of batch 4, read off the proposed model's validation curve (docs/results.md,
-# "Forecasts: the means' gradient"): by step 450 its moving-vehicle L2 at 3 s has separated from zero motion
-# (0.77 x the reference), and 450 steps is what 24 runs fit into about 9 hours of 2 quiet cores (about 2.5 s per
-# step, one validation, the test split: about 23 minutes per run). The curve has not plateaued there (AP and
-# the forecast still improve at step 900), so the study compares the rows early in training; a longer budget
+# Per-row budget: 600 steps of batch 4, read off the proposed model's validation curve with the shipped recipe
+# (docs/results.md, "The 60-minute recipe": the disentangled box gradient, seed 42): the moving-vehicle L2 at 3 s
+# is 0.94 / 0.77 / 0.73 x the zero-motion reference at steps 300 / 600 / 900, and AP at 0.7 IoU 3.9 / 19.3 /
+# 23.8 %: by 600 the forecasts have separated from zero motion; at 450 they had not (this study's first rows,
+# run at 450 steps and set aside: 0.92 x on validation, 0.94 x on test, 2 m of the true 16.6 m predicted, so the
+# forecasting orderings would have compared rows that all hold boxes nearly still). The curve has not plateaued
+# at 600 (it still rises at 3,000 steps), so the rows are compared well before convergence; a longer budget
 # needs a faster machine (data=simbench-full is the GPU study).
-# Measured 2026-12-16 with the joint box gradient (seed 0, 2 cores shared with one or two other trainings): fit
-# 12.4-20.6 minutes, test 2.0-2.8 minutes per row; those runs were set aside when the recipe switched to the
-# disentangled box gradient (docs/results.md, "The 450-step fit"), and the study restarted with it.
-#   lfplatform ablate --background            (resumable: rerun the same command to continue)
+# Cost, measured 2026-12-16 on this 2-core CPU (70 steps, data cached): one run on both cores 0.62 steps/s, two
+# one-thread runs side by side 0.34 + 0.35 steps/s; with a validation and the test split about 20 minutes per
+# run, 24 runs in about 8 hours.
+#   lfplatform ablate --background --jobs 2   (resumable: rerun the same command to continue)
 name: simbench
 seeds: [0, 1, 2]
 # Overrides of every run, fit and test. The network groups default to +fusion=proposed
@@ -19,8 +21,8 @@ common:
   - data=simbench
   - model=small
   - trainer=cpu
-  - trainer.max_steps=450
-  - trainer.val_check_interval=450
+  - trainer.max_steps=600
+  - trainer.val_check_interval=600
   - checkpoint_every_n_steps=150       # last.ckpt, so a stopped run resumes
   - trainer.limit_val_batches=1.0
   - logger=tensorboard
