@@ -251,6 +251,27 @@ def test_report_tables_reach_the_dashboard(tmp_path):
     assert "study/calibration_good" in accumulator.Tags()["images"]
 
 
+def test_status_shows_the_fit_logs_last_progress_line(tmp_path, capsys):
+    from lfplatform.study.command import main as ablate_main
+    from lfplatform.study.runner import fit_progress
+
+    study, root = _fake_study(tmp_path)
+    (seed_directory(root, "bad", 2) / "test" / "results_test.json").unlink()
+    log = seed_directory(root, "bad", 2) / "fit.log"
+    assert fit_progress(root, "bad", 2) is None  # no log yet
+    log.write_text("\n$ lfplatform fit ...\n[2026-12-16 10:00:00,000][lfplatform][INFO] - network: fusion=proposed\n")
+    assert fit_progress(root, "bad", 2) is None  # a log without progress lines
+    log.write_text(log.read_text() + "x" * 20000 + "\n"  # older than the tail that is read
+                   "[2026-12-16 10:00:05,000][lfplatform][INFO] - step 10/600 (epoch 0): train/loss 6.1, 0.30 steps/s, elapsed 0:00:33, left 0:32:10\n"
+                   "[2026-12-16 10:00:38,000][lfplatform][INFO] - step 20/600 (epoch 0): train/loss 5.9, 0.31 steps/s, elapsed 0:01:05, left 0:31:11\n"
+                   "Validation DataLoader 0: 100%\n")
+    assert fit_progress(root, "bad", 2) == "step 20/600, about 0:31:11 left"
+    assert ablate_main(["--study", str(tmp_path / "study.yaml"), "--output", str(root), "--status"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert "bad/seed2: pending (fit log: step 20/600, about 0:31:11 left)" in lines
+    assert "good/seed0: done" in lines  # finished runs show no progress
+
+
 def test_status_states_and_the_lock(tmp_path):
     study, root = _fake_study(tmp_path)
     (seed_directory(root, "bad", 2) / "test" / "results_test.json").unlink()

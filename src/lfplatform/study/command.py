@@ -61,7 +61,8 @@ def _logger_choice(study_common: tuple[str, ...], overrides: list[str]) -> str:
 
 def main(argv: list[str]) -> int:
     from lfplatform.study.report import write_report
-    from lfplatform.study.runner import StudyBusyError, lock_holder, run_study, start_in_background, study_status
+    from lfplatform.study.runner import (StudyBusyError, fit_progress, lock_holder, run_study, start_in_background,
+                                         study_status)
 
     args = parser().parse_args(argv)
     try:
@@ -81,7 +82,8 @@ def main(argv: list[str]) -> int:
             print(f"runner pid {holder or '?'} is working on {root} (log {root / 'ablate.log'})"
                   if holder is not None else f"no runner is working on {root}")
             for key, seed, state in study_status(study, root):
-                print(f"{key}/seed{seed}: {state}")
+                progress = fit_progress(root, key, seed) if state in ("pending", "partial") else None
+                print(f"{key}/seed{seed}: {state}" + (f" (fit log: {progress})" if progress else ""))
             return 0
         logger = _logger_choice(study.common, args.overrides)
         if not (Path(configs_dir()) / "logger" / f"{logger}.yaml").is_file():

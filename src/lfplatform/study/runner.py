@@ -20,6 +20,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -66,6 +67,25 @@ def row_state(root: Path, row: Row, seed: int) -> str:
     if row.trained and checkpoint_of(root, row, seed).is_file():
         return "partial"
     return "pending"
+
+
+FIT_PROGRESS = re.compile(r"\] - step (\d+)/(\d+) .*?(?:, left (\S+))?$", re.MULTILINE)
+
+
+def fit_progress(root: Path, row_key: str, seed: int) -> str | None:
+    """The last progress line of a run's fit log as ``step N/M`` (``, about H:MM:SS left`` when the log says),
+    or None when the log has none: what ``--status`` shows for a fit that has not finished."""
+    path = seed_directory(root, row_key, seed) / "fit.log"
+    if not path.is_file():
+        return None
+    with open(path, "rb") as log:
+        log.seek(max(0, path.stat().st_size - 16384))  # the progress lines come every few seconds
+        tail = log.read().decode("utf-8", errors="replace")
+    matches = FIT_PROGRESS.findall(tail)
+    if not matches:
+        return None
+    step, total, left = matches[-1]
+    return f"step {step}/{total}" + (f", about {left} left" if left else "")
 
 
 def study_status(study: Study, root: Path) -> list[tuple[str, int, str]]:
