@@ -27,7 +27,7 @@ from lfplatform.study.definition import StudyDefinitionError, load_study
 from lfplatform.study.report import BEGIN, END, collect, ordering_verdict, table_markdown, write_report
 from lfplatform.study.runner import StudyBusyError, StudyLock, lock_holder, row_state, seed_directory, study_status
 
-from conftest import TINY_RUN, run_cli
+from conftest import LFPLATFORM, TINY_RUN, run_cli
 
 PAPER_ROWS = {
     "Early Fusion", "No Transformer Network", "Global Ego-Motion Feature", "Proposed Method", "No Uncertainty",
@@ -270,6 +270,19 @@ def test_status_shows_the_fit_logs_last_progress_line(tmp_path, capsys):
     lines = capsys.readouterr().out.splitlines()
     assert "bad/seed2: pending (fit log: step 20/600, about 0:31:11 left)" in lines
     assert "good/seed0: done" in lines  # finished runs show no progress
+
+
+def test_status_into_a_closed_pipe_stops_quietly(tmp_path):
+    """`lfplatform ablate --status | head`: the reader closes the pipe before the output ends."""
+    study, root = _fake_study(tmp_path)
+    env = {**os.environ, "WANDB_MODE": "disabled"}
+    env.pop("LFPLATFORM_COMMAND", None)
+    process = subprocess.Popen([LFPLATFORM, "ablate", "--study", str(tmp_path / "study.yaml"), "--output", str(root),
+                                "--status"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    process.stdout.close()  # before the command has written anything (its imports take longer)
+    stderr = process.communicate(timeout=120)[1].decode()
+    assert process.returncode == 1
+    assert stderr == ""  # no "error: [Errno 32] Broken pipe", no traceback
 
 
 def test_status_states_and_the_lock(tmp_path):

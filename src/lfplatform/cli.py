@@ -240,6 +240,10 @@ def main(argv: list[str] | None = None) -> None:
         os.environ[VERBOSE_ENV] = "1"  # inherited by DDP ranks and the study's runs
     try:
         _main(args)
+    except BrokenPipeError:
+        # The reader of the output went away (`lfplatform ablate --status | head`): stop quietly, as Unix tools do.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at interpreter exit
+        sys.exit(1)
     except Exception as error:
         message = user_error_message(error)
         if message is None:

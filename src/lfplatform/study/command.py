@@ -108,6 +108,8 @@ def main(argv: list[str]) -> int:
             print("lfplatform ablate: error: these runs failed (rerun to retry them): " + "; ".join(failures), file=sys.stderr)
             return 1
         return 0
+    except BrokenPipeError:
+        raise  # the reader of the output went away: lfplatform.cli stops quietly
     except (StudyDefinitionError, StudyBusyError, ResultsInputError, ValueError, OSError) as err:
         if os.environ.get("HYDRA_FULL_ERROR") == "1":  # --verbose
             raise
