@@ -251,6 +251,60 @@ def test_report_tables_reach_the_dashboard(tmp_path):
     assert "study/calibration_good" in accumulator.Tags()["images"]
 
 
+def _level_metrics(ap1, ap2, l2_1, l2_2, moving, zero_moving):
+    metrics = {}
+    for prefix, ap, l2 in (("", ap1, l2_1), ("LEVEL_1/", ap1, l2_1), ("LEVEL_2/", ap2, l2_2)):
+        metrics.update({f"{prefix}AP/vehicle": ap, f"{prefix}vehicle/l2@3.0s": l2, f"{prefix}vehicle/recall": 0.8})
+    metrics.update({"vehicle/l2@3.0s/moving": moving, "vehicle/l2@3.0s/zero_motion_moving": zero_moving,
+                    "vehicle/l2@3.0s/static": 0.5, "vehicle/displacement@3.0s/moving_pred": 4.0,
+                    "vehicle/displacement@3.0s/moving_true": 10.0})
+    return metrics
+
+
+def test_orderings_are_checked_on_each_level_and_moving_vehicles_against_their_zero_motion(tmp_path):
+    from lfplatform.study.report import motion_markdown, orderings_markdown
+
+    study = load_study(str(_write(tmp_path, """\
+seeds: [0, 1]
+rows: {good: {label: Good}, bad: {label: Bad}}
+orderings:
+  - {better: good, worse: bad, metric: vehicle/l2@3.0s}
+  - {better: good, worse: bad, metric: LEVEL_2/AP/vehicle}
+""")))
+    assert [(o.level, o.at_level("LEVEL_2").metric) for o in study.orderings] == [
+        (None, "LEVEL_2/vehicle/l2@3.0s"), ("LEVEL_2", "LEVEL_2/AP/vehicle")]
+    # LEVEL_1: good has the lower L2 on both seeds; LEVEL_2: the higher L2 on both; AP LEVEL_2 good > bad
+    metrics = {("good", 0): _level_metrics(0.5, 0.4, 1.0, 2.0, 6.0, 12.0), ("good", 1): _level_metrics(0.5, 0.4, 1.2, 2.2, 9.0, 10.0),
+               ("bad", 0): _level_metrics(0.3, 0.2, 1.5, 1.5, 8.0, 10.0), ("bad", 1): _level_metrics(0.3, 0.2, 1.4, 1.6, 8.0, 8.0)}
+    results = {key: [{"seed": seed, "metrics": metrics[key, seed], "timing": {}} for seed in (0, 1)] for key in ("good", "bad")}
+    table = orderings_markdown(study, results)
+    assert "| Claim | Metric | LEVEL_1 | LEVEL_2 |" in table
+    assert ("| Good beats Bad | vehicle/l2@3.0s | **holds**: margin 35.0 ± 21.2 cm (per seed: +50.0, +20.0) | "
+            "**does not hold**: margin -55.0 ± 7.1 cm (per seed: -50.0, -60.0) |") in table
+    assert "| Good beats Bad | AP/vehicle | - | **holds**: margin 20.0 ± 0.0 pp (per seed: +20.0, +20.0) |" in table
+    assert "Claims per verdict: LEVEL_1: holds 1; LEVEL_2: holds 1, does not hold 1." in table
+
+    motion = motion_markdown(study, results, 3.0)
+    good_row = next(line for line in motion.splitlines() if line.startswith("| Good |"))
+    # moving L2 (6, 9) m, zero motion (12, 10) m: ratios 0.5 and 0.9 per seed
+    assert good_row.startswith("| Good | 750 ± 212 | 1100 ± 141 | 0.70 ± 0.28 | 4.0 ± 0.0 / 10.0 ± 0.0 | 50 ± 0 |")
+    assert good_row.endswith("| 50.0 ± 0.0 | 80 ± 0 | 110 ± 14 | 40.0 ± 0.0 | 80 ± 0 | 210 ± 14 |")
+    assert motion_markdown(study, {"good": [{"seed": 0, "metrics": {"AP/vehicle": 0.5}}]}, 3.0) == ""
+
+
+def test_background_runner_gets_each_option_once(tmp_path, monkeypatch, capsys):
+    from lfplatform.study import runner
+    from lfplatform.study.command import main as ablate_main
+
+    started = []
+    monkeypatch.setattr(runner, "start_in_background", lambda arguments, root: started.append(arguments) or 4242)
+    monkeypatch.chdir(tmp_path)
+    assert ablate_main(["--output", "study", "--background", "--jobs", "2", "--rows", "proposed", "logger=csv"]) == 0
+    assert "(pid 4242)" in capsys.readouterr().out
+    assert started == [["--study", "simbench", "--output", str(tmp_path / "study"), "--report-to",
+                        str(tmp_path / "study" / "results.md"), "--jobs", "2", "--rows", "proposed", "logger=csv"]]
+
+
 def test_status_shows_the_fit_logs_last_progress_line(tmp_path, capsys):
     from lfplatform.study.command import main as ablate_main
     from lfplatform.study.runner import fit_progress

@@ -51,6 +51,17 @@ def _subset(text: str | None, allowed, what: str, convert=str):
     return chosen
 
 
+def _foreground_arguments(args: argparse.Namespace, root: Path, report: Path) -> list[str]:
+    """The options of this command for the detached runner, with the folders resolved (each option once: the
+    runner records them in study.json)."""
+    study = str(Path(args.study).resolve()) if args.study.endswith((".yaml", ".yml")) else args.study
+    arguments = ["--study", study, "--output", str(root), "--report-to", str(report), "--jobs", str(args.jobs)]
+    for option, value in (("--seeds", args.seeds), ("--rows", args.rows)):
+        if value is not None:
+            arguments += [option, value]
+    return arguments + (["--report-only"] if args.report_only else []) + list(args.overrides)
+
+
 def _logger_choice(study_common: tuple[str, ...], overrides: list[str]) -> str:
     choice = "wandb"
     for item in (*study_common, *overrides):
@@ -92,9 +103,7 @@ def main(argv: list[str]) -> int:
             holder = lock_holder(root)
             if holder is not None:
                 raise StudyBusyError(f"a runner (pid {holder}) is already working on {root}; see `tail -f {root / 'ablate.log'}`")
-            forwarded = ["--output", str(root), "--report-to", str(report)]
-            forwarded += [a for a in argv if a != "--background"]
-            pid = start_in_background(forwarded, root)
+            pid = start_in_background(_foreground_arguments(args, root, report), root)
             print(f"lfplatform ablate: study '{study.name}' started in the background (pid {pid}); "
                   f"follow it with `tail -f {root / 'ablate.log'}`, check it with `lfplatform ablate --status"
                   f"{'' if args.study == 'simbench' else ' --study ' + args.study} --output {root}`")

@@ -70,6 +70,16 @@ class Ordering:
     def higher_is_better(self) -> bool:
         return "/AP/" in f"/{self.metric}"  # AP/<class> or <LEVEL>/AP/<class>
 
+    @property
+    def level(self) -> str | None:
+        """The difficulty level the metric names (``LEVEL_2/AP/vehicle`` -> LEVEL_2); None: the headline level."""
+        match = ORDERING_METRIC.match(self.metric)
+        return match.group(1).rstrip("/") if match and match.group(1) else None
+
+    def at_level(self, level: str) -> Ordering:
+        """The same claim on difficulty level ``level`` (a metric that names its level already stays as it is)."""
+        return self if self.level is not None else Ordering(self.better, self.worse, f"{level}/{self.metric}")
+
 
 @dataclass(frozen=True)
 class Study:

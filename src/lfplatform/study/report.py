@@ -112,15 +112,81 @@ def ordering_verdict(ordering: Ordering, results: Mapping[str, Sequence[Mapping[
     return verdict, evidence
 
 
+LEVEL_PREFIX = re.compile(r"^(?!AP/)([A-Z][A-Z0-9_]*)/")  # LEVEL_2/AP/vehicle; AP/vehicle has no level
+
+
+def levels_in(results: Mapping[str, Sequence[Mapping[str, Any]]]) -> list[str]:
+    """The difficulty levels the results have metrics for (``LEVEL_1``, ``LEVEL_2``), sorted; [] for results
+    scored without levels."""
+    return sorted({match.group(1) for entries in results.values() for entry in entries for name in entry["metrics"]
+                   if (match := LEVEL_PREFIX.match(name))})
+
+
+def _verdict_cell(ordering: Ordering, results) -> tuple[str, str]:
+    verdict, evidence = ordering_verdict(ordering, results)
+    return verdict, f"**{verdict}**" + ("" if verdict == "not measured" else f": {evidence}")
+
+
 def orderings_markdown(study: Study, results: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
-    rows = []
+    """Every claim checked on each difficulty level (a claim whose metric names a level, on that level only),
+    and how many claims hold on each."""
+    levels = levels_in(results)
+    columns = levels or ["Verdict"]
+    rows, counts = [], {column: {} for column in columns}
     for ordering in study.orderings:
-        verdict, evidence = ordering_verdict(ordering, results)
         claim = f"{study.rows[ordering.better].label} beats {study.rows[ordering.worse].label}"
-        rows.append([claim, ordering.metric, f"**{verdict}**", evidence])
+        metric = ordering.metric.split("/", 1)[1] if ordering.level else ordering.metric
+        cells = []
+        for column in columns:
+            if levels and ordering.level not in (None, column):
+                cells.append(MISSING)
+                continue
+            verdict, cell = _verdict_cell(ordering.at_level(column) if levels else ordering, results)
+            counts[column][verdict] = counts[column].get(verdict, 0) + 1
+            cells.append(cell)
+        rows.append([claim, metric, *cells])
+    order = ("holds", "holds (1 seed)", "does not hold", "does not hold (1 seed)", "mixed across seeds", "not measured")
+    tally = [f"{column}: " + ", ".join(f"{v} {counts[column][v]}" for v in order if v in counts[column])
+             for column in columns]
     return ("### The paper's orderings, checked\n\n"
-            "Margin: how much the first row beats the second (positive: as the paper found), paired by seed.\n\n"
-            + markdown_table(("Claim", "Metric", "Verdict", "Evidence"), rows))
+            "Margin: how much the first row beats the second (positive: as the paper found), paired by seed: "
+            "mean ± std over the seeds both rows finished, then each seed's. A claim holds when it holds on every "
+            "such seed." + (" Each claim is checked on every difficulty level." if levels else "") + "\n\n"
+            + markdown_table(("Claim", "Metric", *columns), rows) + "\nClaims per verdict: " + "; ".join(tally)
+            + ".\n")
+
+
+def motion_markdown(study: Study, results: Mapping[str, Sequence[Mapping[str, Any]]], horizon: float) -> str:
+    """Per row, the vehicle forecasts at ``horizon`` split by motion (headline level) with the zero-motion
+    reference on the same pairs, and AP / recall / L2 per difficulty level; "" when no row has these metrics."""
+    t = f"{float(horizon)}s"
+    moving, zero, static = f"vehicle/l2@{t}/moving", f"vehicle/l2@{t}/zero_motion_moving", f"vehicle/l2@{t}/static"
+    predicted, true = f"vehicle/displacement@{t}/moving_pred", f"vehicle/displacement@{t}/moving_true"
+    levels = levels_in(results)
+    header = ["Row", "moving L2 (cm)", "zero motion, same pairs (cm)", "ratio", "moving displacement pred / true (m)",
+              "parked L2 (cm)"]
+    for level in levels:
+        header += [f"{level} AP (%)", f"{level} recall (%)", f"{level} L2 (cm)"]
+    rows, measured = [], False
+    for key, row in study.rows.items():
+        entries = results.get(key, [])
+        ratios = [a / b if b > 0 else math.nan for a, b in zip(_values(entries, moving), _values(entries, zero))]
+        cells = [row.label, _summary(_values(entries, moving), 100.0, 0), _summary(_values(entries, zero), 100.0, 0),
+                 _summary(ratios, 1.0, 2),
+                 f"{_summary(_values(entries, predicted), 1.0, 1)} / {_summary(_values(entries, true), 1.0, 1)}",
+                 _summary(_values(entries, static), 100.0, 0)]
+        for level in levels:
+            cells += [_summary(_values(entries, f"{level}/AP/vehicle"), 100.0, 1),
+                      _summary(_values(entries, f"{level}/vehicle/recall"), 100.0, 0),
+                      _summary(_values(entries, f"{level}/vehicle/l2@{t}"), 100.0, 0)]
+        measured |= cells[1] != MISSING
+        rows.append(cells)
+    if not measured:
+        return ""
+    return (f"### Vehicle forecasts at {float(horizon)} s by motion, and per difficulty level (mean ± std over seeds)\n\n"
+            "Moving: ground-truth displacement of at least 1 m over the horizon; the zero-motion reference holds each "
+            "row's own matched t = 0 boxes still; ratio: moving L2 / zero motion per seed. Motion columns on the "
+            "headline level.\n\n" + markdown_table(header, rows, numbers_right=True))
 
 
 def _calibration_png(study: Study, root: Path, key: str, target: Path) -> Path | None:
@@ -203,6 +269,9 @@ def report_markdown(study: Study, results, times: Sequence[float], images: Mappi
     parts += [f"Compute of the finished runs: {fit_total / 60:.1f} min of training (data generation included) and "
               f"{test_total / 60:.1f} min of testing, {(fit_total + test_total) / 60:.1f} min in all.", ""]
     parts += [table_markdown(table, results, times) for table in study.tables]
+    motion = motion_markdown(study, results, times[-1])
+    if motion:
+        parts.append(motion)
     parts.append(details_markdown(study, results))
     if study.orderings:
         parts.append(orderings_markdown(study, results))

@@ -51,8 +51,9 @@ tables:
     rows: [{proposed: Vehicle Only}, multiclass]
     classes: [vehicle, bicycle, pedestrian]
 calibration: [proposed]
-# The paper's claims, checked by the report per seed: `better` has the lower L2 (or higher AP) than `worse`.
-# Unprefixed metrics are the headline level (LEVEL_1); LEVEL_2/... the same on every vehicle with a point.
+# The paper's claims, checked by the report per seed and on each difficulty level (LEVEL_1: more than 5 points in
+# the box, LEVEL_2: at least 1): `better` has the lower L2 (or higher AP) than `worse`. A metric may name one
+# level (LEVEL_2/AP/vehicle) to be checked on that level only.
 orderings:
   - {better: proposed, worse: early_fusion, metric: vehicle/l2@3.0s}
   - {better: proposed, worse: no_transformer, metric: vehicle/l2@3.0s}
@@ -65,5 +66,3 @@ orderings:
   - {better: proposed, worse: zero_motion, metric: vehicle/l2@3.0s/moving}
   - {better: proposed, worse: early_fusion, metric: vehicle/l2@3.0s/moving}
   - {better: proposed, worse: no_curriculum, metric: vehicle/l2@3.0s/moving}
-  - {better: proposed, worse: early_fusion, metric: LEVEL_2/vehicle/l2@3.0s}
-  - {better: proposed, worse: no_uncertainty, metric: LEVEL_2/AP/vehicle}
