@@ -25,7 +25,8 @@ from lfplatform.evaluation.tables import write_results
 from lfplatform.metrics import ForecastL2AtRecall
 from lfplatform.study.definition import StudyDefinitionError, load_study
 from lfplatform.study.report import BEGIN, END, collect, ordering_verdict, table_markdown, write_report
-from lfplatform.study.runner import StudyBusyError, StudyLock, lock_holder, row_state, seed_directory, study_status
+from lfplatform.study.runner import (StudyBusyError, StudyLock, lock_holder, row_state, run_order, seed_directory,
+                                     study_status)
 
 from conftest import LFPLATFORM, TINY_RUN, run_cli
 
@@ -324,6 +325,30 @@ def test_status_shows_the_fit_logs_last_progress_line(tmp_path, capsys):
     lines = capsys.readouterr().out.splitlines()
     assert "bad/seed2: pending (fit log: step 20/600, about 0:31:11 left)" in lines
     assert "good/seed0: done" in lines  # finished runs show no progress
+
+
+def test_status_ends_with_the_work_left_and_its_time_at_the_finished_runs_pace(tmp_path, capsys):
+    from lfplatform.study.command import main as ablate_main
+    from lfplatform.study.runner import recorded_jobs, work_left
+
+    study, root = _fake_study(tmp_path)
+    for seed, key in run_order(study):
+        timing = seed_directory(root, key, seed) / "timing.json"
+        if timing.is_file():
+            timing.write_text(json.dumps({**json.loads(timing.read_text()), "test_seconds": 30.0}))
+    (seed_directory(root, "bad", 2) / "test" / "results_test.json").unlink()
+    (seed_directory(root, "bad", 2) / "fit.log").write_text(
+        "[2026-12-16 10:00:05,000][lfplatform][INFO] - step 150/600 (epoch 0): train/loss 6.1, 0.30 steps/s\n")
+    # finished fits: good 60/120/180 s, bad 60/120 s (mean 108 s); bad/seed2 has 3/4 of its steps left;
+    # tests left: bad/seed2 and ref/seed2, at the finished tests' 30 s
+    left = work_left(study, root)
+    assert (left.fits, left.tests) == (0.75, 2) and left.seconds == pytest.approx(0.75 * 108 + 2 * 30)
+    assert recorded_jobs(root) == 1
+    (root / "study.json").write_text(json.dumps({"invocations": [{"command": ["lfplatform", "ablate", "--jobs", "2"]}]}))
+    assert recorded_jobs(root) == 2
+    assert ablate_main(["--study", str(tmp_path / "study.yaml"), "--output", str(root), "--status"]) == 0
+    assert capsys.readouterr().out.splitlines()[-1] == (
+        "left: 0.8 fits and 2 tests, about 2 min of run time at the finished runs' mean (about 1 min with --jobs 2, as last run)")
 
 
 def test_status_into_a_closed_pipe_stops_quietly(tmp_path):

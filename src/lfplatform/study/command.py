@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -62,6 +63,22 @@ def _foreground_arguments(args: argparse.Namespace, root: Path, report: Path) ->
     return arguments + (["--report-only"] if args.report_only else []) + list(args.overrides)
 
 
+def _work_left_line(left, jobs: int) -> str:
+    """``--status``'s last line: the fits and tests left and, once some have finished, about how long they take."""
+    if not left.fits and not left.tests:
+        return "left: nothing; every run is done"
+    text = f"left: {left.fits:.1f} fits and {left.tests} tests"
+    if not math.isfinite(left.seconds):
+        return text + " (no finished fit and test yet to time them by)"
+    text += f", about {_duration(left.seconds)} of run time at the finished runs' mean"
+    return text + (f" (about {_duration(left.seconds / jobs)} with --jobs {jobs}, as last run)" if jobs > 1 else "")
+
+
+def _duration(seconds: float) -> str:
+    minutes = round(seconds / 60)
+    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{minutes} min"
+
+
 def _logger_choice(study_common: tuple[str, ...], overrides: list[str]) -> str:
     choice = "wandb"
     for item in (*study_common, *overrides):
@@ -72,8 +89,8 @@ def _logger_choice(study_common: tuple[str, ...], overrides: list[str]) -> str:
 
 def main(argv: list[str]) -> int:
     from lfplatform.study.report import write_report
-    from lfplatform.study.runner import (StudyBusyError, fit_progress, lock_holder, run_study, start_in_background,
-                                         study_status)
+    from lfplatform.study.runner import (StudyBusyError, fit_progress, lock_holder, recorded_jobs, run_study,
+                                         start_in_background, study_status, work_left)
 
     args = parser().parse_args(argv)
     try:
@@ -95,6 +112,7 @@ def main(argv: list[str]) -> int:
             for key, seed, state in study_status(study, root):
                 progress = fit_progress(root, key, seed) if state in ("pending", "partial") else None
                 print(f"{key}/seed{seed}: {state}" + (f" (fit log: {progress})" if progress else ""))
+            print(_work_left_line(work_left(study, root), recorded_jobs(root)))
             return 0
         logger = _logger_choice(study.common, args.overrides)
         if not (Path(configs_dir()) / "logger" / f"{logger}.yaml").is_file():

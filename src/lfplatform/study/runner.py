@@ -19,12 +19,14 @@ from __future__ import annotations
 
 import fcntl
 import json
+import math
 import os
 import re
 import signal
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -72,9 +74,8 @@ def row_state(root: Path, row: Row, seed: int) -> str:
 FIT_PROGRESS = re.compile(r"\] - step (\d+)/(\d+) .*?(?:, left (\S+))?$", re.MULTILINE)
 
 
-def fit_progress(root: Path, row_key: str, seed: int) -> str | None:
-    """The last progress line of a run's fit log as ``step N/M`` (``, about H:MM:SS left`` when the log says),
-    or None when the log has none: what ``--status`` shows for a fit that has not finished."""
+def _last_progress(root: Path, row_key: str, seed: int) -> tuple[int, int, str] | None:
+    """(step, total steps, time left as logged or "") of the last progress line of a run's fit log."""
     path = seed_directory(root, row_key, seed) / "fit.log"
     if not path.is_file():
         return None
@@ -85,7 +86,65 @@ def fit_progress(root: Path, row_key: str, seed: int) -> str | None:
     if not matches:
         return None
     step, total, left = matches[-1]
+    return int(step), int(total), left
+
+
+def fit_progress(root: Path, row_key: str, seed: int) -> str | None:
+    """The last progress line of a run's fit log as ``step N/M`` (``, about H:MM:SS left`` when the log says),
+    or None when the log has none: what ``--status`` shows for a fit that has not finished."""
+    progress = _last_progress(root, row_key, seed)
+    if progress is None:
+        return None
+    step, total, left = progress
     return f"step {step}/{total}" + (f", about {left} left" if left else "")
+
+
+@dataclass(frozen=True)
+class WorkLeft:
+    """What a study has still to run: ``fits`` (a fit stopped part way counts the share of its steps left),
+    ``tests``, and ``seconds``, their wall time at the mean of the finished fits' and tests' (NaN before one
+    of each has finished)."""
+
+    fits: float
+    tests: int
+    seconds: float
+
+
+def _timing(directory: Path) -> dict[str, float]:
+    try:
+        return json.loads((directory / "timing.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def work_left(study: Study, root: Path) -> WorkLeft:
+    """The fits and tests of ``study`` in ``root`` not finished yet, and about how long they take."""
+    fit_seconds, test_seconds, fits, tests = [], [], 0.0, 0
+    for seed, key in run_order(study):
+        row, timing = study.rows[key], _timing(seed_directory(root, key, seed))
+        state = row_state(root, row, seed)
+        if row.trained and state in ("done", "trained"):
+            fit_seconds += [timing["fit_seconds"]] if "fit_seconds" in timing else []
+        elif row.trained:
+            progress = _last_progress(root, key, seed)
+            fits += 1.0 - (min(progress[0], progress[1]) / progress[1] if progress and progress[1] > 0 else 0.0)
+        if state == "done":
+            test_seconds += [timing["test_seconds"]] if "test_seconds" in timing else []
+        else:
+            tests += 1
+    mean_fit = sum(fit_seconds) / len(fit_seconds) if fit_seconds else math.nan
+    mean_test = sum(test_seconds) / len(test_seconds) if test_seconds else math.nan
+    return WorkLeft(fits, tests, fits * (mean_fit if fits else 0.0) + tests * (mean_test if tests else 0.0))
+
+
+def recorded_jobs(root: Path) -> int:
+    """The ``--jobs`` of the study's latest recorded invocation (1 when none is recorded)."""
+    try:
+        command = json.loads((root / "study.json").read_text())["invocations"][-1]["command"]
+        jobs = [a.split("=", 1)[1] for a in command if a.startswith("--jobs=")]
+        return max(1, int(jobs[-1] if jobs else command[command.index("--jobs") + 1]))
+    except (OSError, ValueError, KeyError, IndexError, TypeError, json.JSONDecodeError):
+        return 1
 
 
 def study_status(study: Study, root: Path) -> list[tuple[str, int, str]]:
