@@ -111,6 +111,7 @@ class WorkLeft:
 
 
 def _timing(directory: Path) -> dict[str, float]:
+    """A run's timing.json ({} when absent or unreadable)."""
     try:
         return json.loads((directory / "timing.json").read_text())
     except (OSError, json.JSONDecodeError):
@@ -243,13 +244,9 @@ def record_invocation(root: Path, study: Study, command: list[str]) -> None:
 
 
 def _add_timing(directory: Path, stage: str, seconds: float) -> None:
-    path = directory / "timing.json"
-    try:
-        timing = json.loads(path.read_text()) if path.is_file() else {}
-    except json.JSONDecodeError:
-        timing = {}
+    timing = _timing(directory)
     timing[f"{stage}_seconds"] = timing.get(f"{stage}_seconds", 0.0) + seconds
-    write_text_atomic(path, json.dumps(timing, indent=2) + "\n")
+    write_text_atomic(directory / "timing.json", json.dumps(timing, indent=2) + "\n")
 
 
 class RunningStep:

@@ -63,6 +63,12 @@ orderings:
   - {better: proposed, worse: no_uncertainty, metric: vehicle/l2@3.0s}
   - {better: proposed, worse: no_uncertainty, metric: AP/vehicle}
   - {better: proposed, worse: zero_motion, metric: vehicle/l2@3.0s}
+# Every L2 claim again on the moving vehicles (ground truth moves >= 1 m over the horizon), where forecasting
+# shows; the all-vehicle L2 is mostly parked cars and compares each row's own matched detections.
   - {better: proposed, worse: zero_motion, metric: vehicle/l2@3.0s/moving}
   - {better: proposed, worse: early_fusion, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: no_transformer, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: global_ego_motion, metric: vehicle/l2@3.0s/moving}
   - {better: proposed, worse: no_curriculum, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: weight_curriculum, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: no_uncertainty, metric: vehicle/l2@3.0s/moving}
