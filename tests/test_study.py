@@ -67,6 +67,10 @@ def test_shipped_study_rows_compose_into_the_paper_ablations(name, data_seed, lo
     assert configs["multiclass"].head.name == "multiclass"
     assert study.rows["zero_motion"].evaluate == "proposed"
     assert configs["zero_motion"].evaluation.forecast == "zero_motion"
+    if name == "simbench":  # the paper's ranking on the proposed checkpoint, beside No Uncertainty
+        assert study.rows["proposed_probability"].evaluate == "proposed"
+        assert configs["proposed_probability"].model.postprocess.score == "probability"
+        assert configs["no_uncertainty"].model.postprocess.score == "auto"  # = probability without scales
     # Each ablation changes one thing: every other row composes to the proposed config but for its own change.
     base = OmegaConf.to_container(proposed, resolve=False)
     for key, cfg in configs.items():

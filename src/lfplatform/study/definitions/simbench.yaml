@@ -40,12 +40,18 @@ rows:
     label: Zero-Motion Forecast (reference)
     evaluate: proposed                 # no training: the proposed model's checkpoint, t = 0 boxes held still
     overrides: [evaluation.forecast=zero_motion]
+  proposed_probability:
+    # No Uncertainty has no scales to rank by, so it ranks by class probability (score: auto); this row ranks the
+    # proposed model's detections the same way, so that the two rows' AP differ only by what the training did.
+    label: Proposed Method, ranked by probability
+    evaluate: proposed
+    overrides: [model.postprocess.score=probability]
 tables:
   - title: Ablation Study on Multi-Sweep Fusion (paper Table III), LEVEL_1 vehicles
     rows: [early_fusion, no_transformer, global_ego_motion, proposed, zero_motion]
     classes: [vehicle]
   - title: Ablation Study on the Training Procedure (paper Table IV), LEVEL_1 vehicles
-    rows: [no_uncertainty, no_curriculum, weight_curriculum, proposed]
+    rows: [no_uncertainty, no_curriculum, weight_curriculum, proposed, proposed_probability]
     classes: [vehicle]
   - title: Full Sensor Range Multi-Class Detection and Motion Forecasting (paper Table V), LEVEL_1
     rows: [{proposed: Vehicle Only}, multiclass]
@@ -62,6 +68,7 @@ orderings:
   - {better: proposed, worse: weight_curriculum, metric: vehicle/l2@3.0s}
   - {better: proposed, worse: no_uncertainty, metric: vehicle/l2@3.0s}
   - {better: proposed, worse: no_uncertainty, metric: AP/vehicle}
+  - {better: proposed_probability, worse: no_uncertainty, metric: AP/vehicle}
   - {better: proposed, worse: zero_motion, metric: vehicle/l2@3.0s}
 # Every L2 claim again on the moving vehicles (ground truth moves >= 1 m over the horizon), where forecasting
 # shows; the all-vehicle L2 is mostly parked cars and compares each row's own matched detections.
