@@ -260,14 +260,15 @@ def _level_metrics(ap1, ap2, l2_1, l2_2, moving, zero_moving):
     metrics = {}
     for prefix, ap, l2 in (("", ap1, l2_1), ("LEVEL_1/", ap1, l2_1), ("LEVEL_2/", ap2, l2_2)):
         metrics.update({f"{prefix}AP/vehicle": ap, f"{prefix}vehicle/l2@3.0s": l2, f"{prefix}vehicle/recall": 0.8})
-    metrics.update({"vehicle/l2@3.0s/moving": moving, "vehicle/l2@3.0s/zero_motion_moving": zero_moving,
-                    "vehicle/l2@3.0s/static": 0.5, "vehicle/displacement@3.0s/moving_pred": 4.0,
-                    "vehicle/displacement@3.0s/moving_true": 10.0})
+    for prefix in ("", "LEVEL_1/"):  # no motion split on LEVEL_2 here
+        metrics.update({f"{prefix}vehicle/l2@3.0s/moving": moving, f"{prefix}vehicle/l2@3.0s/zero_motion_moving": zero_moving,
+                        f"{prefix}vehicle/l2@3.0s/static": 0.5, f"{prefix}vehicle/displacement@3.0s/moving_pred": 4.0,
+                        f"{prefix}vehicle/displacement@3.0s/moving_true": 10.0})
     return metrics
 
 
 def test_orderings_are_checked_on_each_level_and_moving_vehicles_against_their_zero_motion(tmp_path):
-    from lfplatform.study.report import motion_markdown, orderings_markdown
+    from lfplatform.study.report import motion_markdown, orderings_markdown, with_zero_motion_ratios
 
     study = load_study(str(_write(tmp_path, """\
 seeds: [0, 1]
@@ -275,19 +276,27 @@ rows: {good: {label: Good}, bad: {label: Bad}}
 orderings:
   - {better: good, worse: bad, metric: vehicle/l2@3.0s}
   - {better: good, worse: bad, metric: LEVEL_2/AP/vehicle}
+  - {better: good, worse: bad, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
 """)))
     assert [(o.level, o.at_level("LEVEL_2").metric) for o in study.orderings] == [
-        (None, "LEVEL_2/vehicle/l2@3.0s"), ("LEVEL_2", "LEVEL_2/AP/vehicle")]
+        (None, "LEVEL_2/vehicle/l2@3.0s"), ("LEVEL_2", "LEVEL_2/AP/vehicle"),
+        (None, "LEVEL_2/vehicle/l2@3.0s/moving_vs_zero_motion")]
     # LEVEL_1: good has the lower L2 on both seeds; LEVEL_2: the higher L2 on both; AP LEVEL_2 good > bad
     metrics = {("good", 0): _level_metrics(0.5, 0.4, 1.0, 2.0, 6.0, 12.0), ("good", 1): _level_metrics(0.5, 0.4, 1.2, 2.2, 9.0, 10.0),
                ("bad", 0): _level_metrics(0.3, 0.2, 1.5, 1.5, 8.0, 10.0), ("bad", 1): _level_metrics(0.3, 0.2, 1.4, 1.6, 8.0, 8.0)}
-    results = {key: [{"seed": seed, "metrics": metrics[key, seed], "timing": {}} for seed in (0, 1)] for key in ("good", "bad")}
+    results = {key: [{"seed": seed, "metrics": with_zero_motion_ratios(metrics[key, seed]), "timing": {}} for seed in (0, 1)]
+               for key in ("good", "bad")}
+    assert results["good"][1]["metrics"]["vehicle/l2@3.0s/moving_vs_zero_motion"] == pytest.approx(0.9)
+    assert "LEVEL_2/vehicle/l2@3.0s/moving_vs_zero_motion" not in results["good"][1]["metrics"]  # no reference there
     table = orderings_markdown(study, results)
     assert "| Claim | Metric | LEVEL_1 | LEVEL_2 |" in table
     assert ("| Good beats Bad | vehicle/l2@3.0s | **holds**: margin 35.0 ± 21.2 cm (per seed: +50.0, +20.0) | "
             "**does not hold**: margin -55.0 ± 7.1 cm (per seed: -50.0, -60.0) |") in table
     assert "| Good beats Bad | AP/vehicle | - | **holds**: margin 20.0 ± 0.0 pp (per seed: +20.0, +20.0) |" in table
-    assert "Claims per verdict: LEVEL_1: holds 1; LEVEL_2: holds 1, does not hold 1." in table
+    # moving / zero motion: good 0.5, 0.9; bad 0.8, 1.0 -> margins +30 and +10 points; LEVEL_2 has no motion split
+    assert ("| Good beats Bad | vehicle/l2@3.0s/moving_vs_zero_motion | **holds**: margin 20.0 ± 14.1 % of zero motion "
+            "(per seed: +30.0, +10.0) | **not measured** |") in table
+    assert "Claims per verdict: LEVEL_1: holds 2; LEVEL_2: holds 1, does not hold 1, not measured 1." in table
 
     motion = motion_markdown(study, results, 3.0)
     good_row = next(line for line in motion.splitlines() if line.startswith("| Good |"))

@@ -27,8 +27,11 @@ from typing import Any
 import yaml
 
 DEFINITIONS = Path(__file__).resolve().parent / "definitions"
-# [<LEVEL>/]AP/<class> or [<LEVEL>/]<class>/l2@<seconds>s[/moving|/static]; no level prefix: the headline level.
-ORDERING_METRIC = re.compile(r"^([A-Z][A-Z0-9_]*/)?(AP/[a-z_]+|[a-z_]+/l2@\d+\.\d+s(/moving|/static)?)$")
+# [<LEVEL>/]AP/<class> or [<LEVEL>/]<class>/l2@<seconds>s[/moving|/static|/moving_vs_zero_motion]; no level
+# prefix: the headline level. moving_vs_zero_motion is derived by the report (moving L2 / the zero-motion L2 on the
+# same pairs).
+ORDERING_METRIC = re.compile(
+    r"^([A-Z][A-Z0-9_]*/)?(AP/[a-z_]+|[a-z_]+/l2@\d+\.\d+s(/moving|/static|/moving_vs_zero_motion)?)$")
 
 
 class StudyDefinitionError(ValueError):
@@ -69,6 +72,10 @@ class Ordering:
     @property
     def higher_is_better(self) -> bool:
         return "/AP/" in f"/{self.metric}"  # AP/<class> or <LEVEL>/AP/<class>
+
+    @property
+    def is_ratio(self) -> bool:
+        return self.metric.endswith("/moving_vs_zero_motion")
 
     @property
     def level(self) -> str | None:
@@ -179,7 +186,7 @@ def load_study(name_or_path: str) -> Study:
             raise StudyDefinitionError(f"{where}: each ordering is {{better, worse, metric}}, got {entry!r}")
         if not ORDERING_METRIC.match(str(entry["metric"])):
             raise StudyDefinitionError(
-                f"{where}: ordering metric {entry['metric']!r} is not [LEVEL/]AP/<class> or [LEVEL/]<class>/l2@<seconds>s[/moving|/static] (e.g. vehicle/l2@3.0s/moving)"
+                f"{where}: ordering metric {entry['metric']!r} is not [LEVEL/]AP/<class> or [LEVEL/]<class>/l2@<seconds>s[/moving|/static|/moving_vs_zero_motion] (e.g. vehicle/l2@3.0s/moving)"
             )
         orderings.append(Ordering(str(entry["better"]), str(entry["worse"]), str(entry["metric"])))
     for key in list(calibration) + [o.better for o in orderings] + [o.worse for o in orderings]:

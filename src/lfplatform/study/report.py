@@ -27,6 +27,18 @@ END = "<!-- lfplatform ablate: generated up to here -->"
 DEFAULT_TIMES = (0.0, 1.0, 3.0)
 
 
+def with_zero_motion_ratios(metrics: Mapping[str, float]) -> dict[str, float]:
+    """``metrics`` plus, for every ``<...>/l2@<t>s/moving`` with its zero-motion reference, ``<...>/l2@<t>s/
+    moving_vs_zero_motion``: the forecast's L2 as a fraction of holding the same matched boxes still. Rows with
+    different detectors match different vehicles; the fraction compares them on what the forecast adds."""
+    derived = dict(metrics)
+    for name, value in metrics.items():
+        reference = metrics.get(name.removesuffix("/moving") + "/zero_motion_moving") if name.endswith("/moving") else None
+        if reference is not None and math.isfinite(float(value)) and float(reference) > 0:
+            derived[name + "_vs_zero_motion"] = float(value) / float(reference)
+    return derived
+
+
 def collect(study: Study, root: Path) -> dict[str, list[dict[str, Any]]]:
     """Per row, one entry per tested seed: {"seed", "metrics" (results_test.json's), "timing"}."""
     results: dict[str, list[dict[str, Any]]] = {}
@@ -39,7 +51,8 @@ def collect(study: Study, root: Path) -> dict[str, list[dict[str, Any]]]:
             payload = read_results(directory / "test" / "results_test.json")
             timing_path = directory / "timing.json"
             timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {}
-            entries.append({"seed": seed, "metrics": payload["metrics"], "times": payload.get("times"), "timing": timing})
+            metrics = with_zero_motion_ratios(payload["metrics"])
+            entries.append({"seed": seed, "metrics": metrics, "times": payload.get("times"), "timing": timing})
         results[key] = entries
     return results
 
@@ -99,7 +112,7 @@ def ordering_verdict(ordering: Ordering, results: Mapping[str, Sequence[Mapping[
         return "not measured", "no seed where both rows have this metric"
     sign = 1.0 if ordering.higher_is_better else -1.0
     margins = np.asarray([sign * (better[s] - worse[s]) for s in seeds])  # > 0: the claim holds on that seed
-    scale, unit = (100.0, "pp") if ordering.higher_is_better else (100.0, "cm")
+    scale, unit = (100.0, "pp") if ordering.higher_is_better else (100.0, "% of zero motion" if ordering.is_ratio else "cm")
     mean, std, count = mean_and_std(list(margins))
     if (margins > 0).all():
         verdict = "holds" if count > 1 else "holds (1 seed)"
@@ -170,7 +183,7 @@ def motion_markdown(study: Study, results: Mapping[str, Sequence[Mapping[str, An
     rows, measured = [], False
     for key, row in study.rows.items():
         entries = results.get(key, [])
-        ratios = [a / b if b > 0 else math.nan for a, b in zip(_values(entries, moving), _values(entries, zero))]
+        ratios = _values(entries, moving + "_vs_zero_motion")
         cells = [row.label, _summary(_values(entries, moving), 100.0, 0), _summary(_values(entries, zero), 100.0, 0),
                  _summary(ratios, 1.0, 2),
                  f"{_summary(_values(entries, predicted), 1.0, 1)} / {_summary(_values(entries, true), 1.0, 1)}",

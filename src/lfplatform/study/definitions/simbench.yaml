@@ -79,3 +79,10 @@ orderings:
   - {better: proposed, worse: no_curriculum, metric: vehicle/l2@3.0s/moving}
   - {better: proposed, worse: weight_curriculum, metric: vehicle/l2@3.0s/moving}
   - {better: proposed, worse: no_uncertainty, metric: vehicle/l2@3.0s/moving}
+# ... and as a fraction of holding each row's own matched boxes still (rows match different vehicles).
+  - {better: proposed, worse: early_fusion, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
+  - {better: proposed, worse: no_transformer, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
+  - {better: proposed, worse: global_ego_motion, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
+  - {better: proposed, worse: no_curriculum, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
+  - {better: proposed, worse: weight_curriculum, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
+  - {better: proposed, worse: no_uncertainty, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
