@@ -1,5 +1,6 @@
-"""A study's finished rows as the paper's tables (mean +- std over seeds), the checks of the paper's orderings,
-calibration plots (PNG) and the same tables on the dashboard. The tables are built by
+"""A study's finished rows as the paper's tables (mean +- std over seeds), the vehicle forecasts by motion and
+per difficulty level, the checks of the paper's orderings on each level, calibration plots (PNG) and the same
+tables on the dashboard. The tables are built by
 :mod:`lfplatform.metrics.results_table`.
 
 The report is written between two marker lines of the target markdown file; text outside them (the
