@@ -11,7 +11,8 @@
 # needs a faster machine (data=simbench-full is the GPU study).
 # Cost, measured 2026-12-16 on this 2-core CPU (70 steps, data cached): one run on both cores 0.62 steps/s, two
 # one-thread runs side by side 0.34 + 0.35 steps/s; with a validation and the test split about 20 minutes per
-# run, 24 runs in about 8 hours.
+# run, 24 runs in about 8 hours. The whole study as run (2026-12-16..17, 30 runs): 720 min of training and
+# 78 min of testing, about 6.6 hours with --jobs 2.
 #   lfplatform ablate --background --jobs 2   (resumable: rerun the same command to continue)
 name: simbench
 seeds: [0, 1, 2]
