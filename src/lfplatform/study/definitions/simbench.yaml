@@ -2,13 +2,13 @@
 # benchmark data=simbench (version 2), with the CPU recipe (model/loss=cpu, mean_gradient=equalised): 8 trained
 # models x 3 seeds.
 # Per-row budget: 600 steps of batch 4, read off the proposed model's validation curve with the shipped recipe
-# (docs/results.md, "The 60-minute recipe": the disentangled box gradient, seed 42): the moving-vehicle L2 at 3 s
+# (docs/results.md, "The 1,500-step recipe": the disentangled box gradient, seed 42): the moving-vehicle L2 at 3 s
 # is 0.94 / 0.77 / 0.73 x the zero-motion reference at steps 300 / 600 / 900, and AP at 0.7 IoU 3.9 / 19.3 /
 # 23.8 %: by 600 the forecasts have separated from zero motion; at 450 they had not (this study's first rows,
 # run at 450 steps and set aside: 0.92 x on validation, 0.94 x on test, 2 m of the true 16.6 m predicted, so the
 # forecasting orderings would have compared rows that all hold boxes nearly still). The curve has not plateaued
-# at 600 (it still rises at 3,000 steps), so the rows are compared well before convergence; a longer budget
-# needs a faster machine (data=simbench-full is the GPU study).
+# at 600 (AP rises to step 2400 and levels off near 50 % by 3,000: "2,000 and 3,000 steps"), so the rows are
+# compared well before convergence; a longer budget needs a faster machine (data=simbench-full is the GPU study).
 # Cost, measured 2026-12-16 on this 2-core CPU (70 steps, data cached): one run on both cores 0.62 steps/s, two
 # one-thread runs side by side 0.34 + 0.35 steps/s; with a validation and the test split about 20 minutes per
 # run, 24 runs in about 8 hours. The whole study as run (2026-12-16..17, 30 runs): 720 min of training and
