@@ -56,6 +56,8 @@ def test_shipped_study_rows_compose_into_the_paper_ablations(name, data_seed, lo
     # the current study trains with the CPU recipe, the first one and the paper-size one with the paper's loss
     assert proposed.model.loss.cls_normalizer == loss
     assert proposed.model.loss.mean_gradient == mean_gradient
+    if name != "simbench-full":  # both CPU studies keep the network and loss their documented tables were run with
+        assert proposed.model.backbone.num_stages == 3 and proposed.model.loss.heading_weight == 0.0
     assert (proposed.fusion.name, proposed.curriculum.name, proposed.head.name) == ("proposed", "uncertainty", "vehicle")
     assert proposed.fusion.ego_motion_frame == "local" and proposed.model.loss.uncertainty is True
     assert configs["early_fusion"].fusion.name == "early"

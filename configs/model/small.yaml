@@ -1,11 +1,14 @@
 # CPU-sized network: trains on the simulated `small` sensor within minutes on 2 cores.
 # The objective is the group model/loss: cpu (the CPU recipe, default) or paper (the paper's normalisation).
+# num_stages: 5 column halvings (stride 32; 352 K parameters, about the step time of 3): a pixel sees the whole of a
+# near car, and at 1,000 steps of data=simbench AP at 0.7 IoU was 37.8 % against 25.3 % with 3 stages
+# (docs/results.md, "Five backbone stages"). The reproduction study ran with 3 (its definition pins them).
 defaults:
   - loss: cpu
   - _self_
 backbone:
   channels: 32
-  num_stages: 3
+  num_stages: 5
   blocks_per_stage: 1
 optimizer:
   name: adamw          # adamw | adam (LaserNet's set-up: Adam with warm-up and exponential decay)

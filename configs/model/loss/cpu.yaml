@@ -1,5 +1,5 @@
-# The CPU recipe's objective (the default; docs/results.md, "Training recipe"): the same terms as the paper with
-# four changes so that a short CPU budget trains both heads, the forecasts and well-placed boxes:
+# The CPU recipe's objective (the default; docs/results.md, "Training recipe"): the paper's terms with four changes
+# and one extra term so that a short CPU budget trains both heads, the forecasts and well-placed boxes:
 # - the focal loss is divided by the foreground pixel count (RetinaNet) instead of all pixels, and lambda = 1:
 #   at initialisation the paper's weighting gives the classifier 1/300 of the regression's gradient on the
 #   shared layers, and the classifier then barely learns in a few thousand steps;
@@ -11,6 +11,9 @@
 # - box_gradient: disentangled: centre, heading and dims each trained on their own corners with the other parts at
 #   the ground truth (same loss value): the joint corner loss kept the boxes 0.3-0.6 m short while the heading was
 #   uncertain; AP at 0.7 IoU was higher in each of three paired runs (docs/results.md, "The 450-step fit").
+# - heading_weight: 1.0: an L1 term on the t = 0 rotation output (losses/heading.py; not in the paper): the corner
+#   loss turns side-on cars' headings both ways and the pushes cancel; the term pulls them straight at the truth.
+#   Higher AP on each of two seeds of the 450-step fit and at 500 / 1,000 steps of data=simbench ("The heading").
 # The paper's values: model/loss=paper.
 lambda_reg: 1.0
 gamma: 2.0
@@ -20,4 +23,4 @@ object_weight: capped
 object_weight_cap: 20
 mean_gradient: equalised   # kl (the paper's) | equalised
 box_gradient: disentangled # joint (the paper's) | disentangled (docs/results.md, "The 450-step fit")
-heading_weight: 0.0      # L1 on the t = 0 rotation output (losses/heading.py); 0: off, as in the paper
+heading_weight: 1.0      # L1 on the t = 0 rotation output (losses/heading.py); 0: off, as in the paper

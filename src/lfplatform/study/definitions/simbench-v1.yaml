@@ -8,6 +8,7 @@ seeds: [0, 1]
 common:
   - data=simbench-v1
   - model=small
+  - model.backbone.num_stages=3   # model=small as it was then (now 5 stages)
   - model/loss=paper
   - trainer=cpu
   - trainer.max_steps=400

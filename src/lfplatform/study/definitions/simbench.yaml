@@ -21,6 +21,10 @@ seeds: [0, 1, 2]
 common:
   - data=simbench
   - model=small
+  # the recipe the study was run with (2026-12-16..17), before model=small took 5 backbone stages and the CPU loss
+  # the heading term: the study's tables in docs/results.md are reproduced with these two
+  - model.backbone.num_stages=3
+  - model.loss.heading_weight=0.0
   - trainer=cpu
   - trainer.max_steps=600
   - trainer.val_check_interval=600
