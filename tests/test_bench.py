@@ -16,6 +16,8 @@ from lfplatform.bench.report import to_markdown
 from lfplatform.bench.run import main
 from lfplatform.model.blocks import NetworkInputError
 
+from conftest import group_config
+
 TINY = [
     "--quick", "--sensors", "8x128", "--num-sweeps", "3", "--runs", "2", "--warmup", "1",
     "--ranges", "10,20", "--bev-resolution", "2.0", "--scaling-runs", "1",
@@ -85,7 +87,9 @@ def test_tiny_bench_writes_every_section_with_positive_ratios(tiny_report, capsy
     scaling = report["scaling"]
     assert scaling["forward_only"] and scaling["bev_resolution_coarse"]
     assert [row["range_m"] for row in scaling["rows"]] == [10.0, 20.0]
-    assert [row["bev_cells"][0] for row in scaling["rows"]] == [16, 24]  # ceil(2 R / 2 m) up to a multiple of 8
+    stride = 2 ** group_config("model", "small")["backbone"]["num_stages"]  # the BEV U-Net has the RV one's stages
+    # ceil(2 R / 2 m) cells per side, padded up to a multiple of the backbone's total stride
+    assert [row["bev_cells"][0] for row in scaling["rows"]] == [math.ceil(r / stride) * stride for r in (10, 20)]
     for row in scaling["rows"]:
         assert _positive(row["rv_ratio"]) and _positive(row["bev_ratio"]) and _positive(row["bev_over_rv"])
         assert row["bev_resolution_m"] == 2.0 and row["bev_coarse"] and "bev_fallback" not in row
@@ -177,7 +181,8 @@ def test_markdown_renders_cuda_variants_and_skipped_bev_rows(tiny_report):
     text = to_markdown(report)
     assert "| 8x128 | 12.5 | 60.0 | 4.0 | 2.5 | BackendCompilerFailed: no triton | - |" in text
     assert "skipped (needs about 9.9 GiB" in text and "Device: NVIDIA H100." in text
-    assert "| 0.8 (coarse) | 24x24 | skipped" in text
+    cells = last["bev_cells"]  # the grid side follows the backbone's column stride (model=small's num_stages)
+    assert f"| 0.8 (coarse) | {cells[0]}x{cells[1]} | skipped" in text
 
 
 @pytest.mark.slow

@@ -8,6 +8,8 @@ from lfplatform.bench import scaling
 from lfplatform.bench.bev import BEVGrid
 from lfplatform.bench.run import main
 
+from conftest import group_config
+
 ARGS = ["--sensors", "8x128", "--num-sweeps", "3", "--sections", "scaling", "--model", "small", "--ranges", "10,20",
         "--bev-resolution", "0.5", "--bev-fallback-resolution", "2.0", "--scaling-runs", "1"]  # fmt: skip
 
@@ -19,16 +21,25 @@ def test_bev_bytes_counts_the_input_and_eight_full_resolution_maps():
 
 
 def test_a_range_that_does_not_fit_falls_back_to_the_coarse_grid_flagged(tmp_path, monkeypatch, capsys):
-    # 0.5 m at 10 m: 40 x 40 cells, 1.8 MB; at 20 m: 80 x 80 cells, 7.3 MB; 2 m at 20 m: 24 x 24 cells, 0.7 MB
-    monkeypatch.setattr(scaling, "_available_bytes", lambda device: 6_000_000)  # 60 % of it: 3.6 MB usable
+    backbone = group_config("model", "small")["backbone"]
+    stride = 2 ** backbone["num_stages"]  # the BEV U-Net pads its grid to the RV backbone's total stride
+    fits, too_big, coarse = (BEVGrid(range_m, resolution, height_slices=10, stride=stride)
+                             for range_m, resolution in ((10.0, 0.5), (20.0, 0.5), (20.0, 2.0)))  # fmt: skip
+    need_fits, need_too_big, need_coarse = (scaling.bev_bytes(grid, backbone["channels"], num_sweeps=3)
+                                            for grid in (fits, too_big, coarse))  # fmt: skip
+    assert need_coarse < need_fits < need_too_big
+    # 60 % of the free memory lies between what 0.5 m needs at 10 m and at 20 m
+    free = (need_fits + need_too_big) / 2 / 0.6
+    monkeypatch.setattr(scaling, "_available_bytes", lambda device: free)
     assert main(ARGS + ["--out", str(tmp_path)]) == 0
     rows = json.loads((tmp_path / "bench.json").read_text())["scaling"]["rows"]
-    assert [r["bev_resolution_m"] for r in rows] == [0.5, 2.0] and [r["bev_cells"][0] for r in rows] == [40, 24]
+    assert [r["bev_resolution_m"] for r in rows] == [0.5, 2.0]
+    assert [r["bev_cells"][0] for r in rows] == [fits.cells, coarse.cells]
     assert [r["bev_coarse"] for r in rows] == [True, True]  # both coarser than the standard 0.2 m
     assert "bev_fallback" not in rows[0] and "0.5 m needs more memory" in rows[1]["bev_fallback"]
     assert all(r["bev_ms"] > 0 and r["bev_over_rv"] > 0 for r in rows)
     assert rows[0]["bev_ratio"] == 1.0 and "bev_ratio" not in rows[1]  # no ratio across cell sizes
-    assert "| 2 (coarse) | 24x24 |" in (tmp_path / "bench.md").read_text()
+    assert f"| 2 (coarse) | {coarse.cells}x{coarse.cells} |" in (tmp_path / "bench.md").read_text()
 
 
 def test_a_range_that_fits_nowhere_is_skipped_with_the_memory_it_needs(tmp_path, monkeypatch):
