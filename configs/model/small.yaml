@@ -1,8 +1,9 @@
 # CPU-sized network: trains on the simulated `small` sensor within minutes on 2 cores.
 # The objective is the group model/loss: cpu (the CPU recipe, default) or paper (the paper's normalisation).
-# num_stages: 5 column halvings (stride 32; 352 K parameters, about the step time of 3): a pixel sees the whole of a
-# near car, and at 1,000 steps of data=simbench AP at 0.7 IoU was 37.8 % against 25.3 % with 3 stages
-# (docs/results.md, "Five backbone stages"). The reproduction study ran with 3 (its definition pins them).
+# num_stages: 5 column halvings (stride 32, so sensor widths must be multiples of 32; 352 K parameters, about the
+# step time of 3): a pixel sees the whole of a near car. With the heading term, 2,000 steps of data=simbench gave
+# test AP 52.0 % at 0.7 IoU against 42.4 % with 3 stages and no heading term (docs/results.md, "Five backbone
+# stages"). The reproduction study ran with 3 (its definition pins them).
 defaults:
   - loss: cpu
   - _self_
