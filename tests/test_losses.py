@@ -493,6 +493,9 @@ def test_disentangled_box_gradient_keeps_the_value_and_does_not_shrink_the_dims(
     results = {}
     for mode in ("joint", "disentangled"):
         batch, out = _make_case(TRACKS, [pixel], scale=0.2)  # predicted b = gt b: the KL is flat at zero error
+        # the truth's dims are the decoded prediction bit for bit: exp(log(l)) can differ from l by an ulp, and
+        # the L1's sign gradient of such a residual is not zero (whether it is depends on the CPU's exp and log)
+        batch.boxes[0, 0, :, 2:4] = torch.exp(out.log_dims[0, :, 0, 1]).detach()
         _turn_heading(out, pixel, 0, math.radians(8.0))
         loss, per_step = trajectory_loss(out, batch, batch.cls, gt_scale if uncertainty else None,
                                          uncertainty=uncertainty, mean_gradient=mean_gradient, box_gradient=mode)
