@@ -22,7 +22,9 @@ common:
   - data=simbench
   - model=small
   # the recipe the study was run with (2026-12-16..17), before model=small took 5 backbone stages and the CPU loss
-  # the heading term: the study's tables in docs/results.md are reproduced with these two
+  # the heading term: the study's tables in docs/results.md are reproduced with these two. Kept on purpose: at 600
+  # steps the new default's moving-vehicle forecasts are still at 0.91 x zero motion (validation, seed 0), and the
+  # ~1,000 steps it needs would not fit the 8 hours (docs/results.md, "The study's budget and the new default")
   - model.backbone.num_stages=3
   - model.loss.heading_weight=0.0
   - trainer=cpu
