@@ -11,7 +11,8 @@ import torch
 from lfplatform.data.batch import Batch
 from lfplatform.evaluation.localisation import (
     average_precisions, best_detection_errors, localisation_report, main, oracle_average_precisions,
-    pixel_heading_errors, summarise, summarise_pixel_headings, with_true_parts,
+    pixel_centre_offsets, pixel_heading_errors, summarise, summarise_pixel_headings, summarise_pixel_offsets,
+    with_true_parts,
 )
 from lfplatform.model.outputs import HeadOutput
 
@@ -153,6 +154,65 @@ def test_pixel_heading_summary_closes_the_last_bin():
     assert rows["75-90"]["share_over_30deg"] == 0.5 and rows["all"]["share_over_30deg"] == 0.25
 
 
+def offset_batch():
+    """Two pixels on a 40-point car at (10, 0), one on a 400-point car at (0, 12), one on a 3-point car (below
+    LEVEL_1) and one background pixel; and each kept pixel's true (radial, tangential) offset to its centre."""
+    boxes = torch.zeros(1, 3, 2, 5)
+    boxes[0, :, :, 2:4] = torch.tensor([4.5, 1.9])
+    boxes[0, 0, :, :2] = torch.tensor([10.0, 0.0])
+    boxes[0, 1, :, :2] = torch.tensor([0.0, 12.0])
+    boxes[0, 2, :, :2] = torch.tensor([-20.0, 0.0])
+    points = [(8.0, 0.5), (8.5, -0.6), (0.8, 11.0), (-19.0, 0.2), (5.0, -5.0)]
+    xyz = torch.zeros(1, 1, 1, 5, 3)
+    xyz[0, 0, 0, :, :2] = torch.tensor(points)
+    batch = Batch(images=torch.zeros(1, 1, 3, 1, 5), xyz=xyz, valid=torch.ones(1, 1, 1, 5, dtype=torch.bool),
+                  sweep_to_current=torch.eye(4).expand(1, 1, 4, 4).clone(), cls=torch.tensor([[[1, 1, 1, 1, 0]]]),
+                  obj_index=torch.tensor([[[0, 0, 1, 2, -1]]]), boxes=boxes,
+                  box_valid=torch.ones(1, 3, 2, dtype=torch.bool), box_class=torch.ones(1, 3, dtype=torch.long),
+                  box_points=torch.tensor([[40, 400, 3]]))
+    true = []
+    for (x, y), (cx, cy) in zip(points[:3], [(10.0, 0.0), (10.0, 0.0), (0.0, 12.0)]):
+        azimuth = math.atan2(y, x)
+        true.append(((cx - x) * math.cos(azimuth) + (cy - y) * math.sin(azimuth),
+                     -(cx - x) * math.sin(azimuth) + (cy - y) * math.cos(azimuth)))
+    return batch, true
+
+
+def head_with_offsets(offsets):
+    """A HeadOutput over 1 x 5 pixels whose t = 0 displacement is ``offsets`` (5 x (radial, tangential))."""
+    displacement = torch.zeros(1, 2, 2, 1, 5)
+    displacement[0, 0, :, 0] = torch.tensor(offsets, dtype=torch.float32).T
+    return HeadOutput(logits=torch.zeros(1, 2, 1, 5), log_dims=torch.zeros(1, 2, 1, 5), displacement=displacement,
+                      rotation=torch.zeros(1, 2, 2, 1, 5), log_scale=torch.zeros(1, 2, 2, 1, 5))
+
+
+def test_pixel_centre_offsets_in_the_ray_frame_of_the_kept_pixels():
+    batch, true = offset_batch()
+    learned = head_with_offsets([*true, (0.0, 0.0), (0.0, 0.0)])
+    points, got_true, predicted = pixel_centre_offsets(learned, batch, batch.cls, label=1, min_points=6)
+    assert points.tolist() == [40, 40, 400]
+    expected = torch.tensor(true, dtype=torch.float64)
+    torch.testing.assert_close(got_true, expected, atol=1e-6, rtol=0)
+    torch.testing.assert_close(predicted, expected, atol=1e-6, rtol=0)
+    rows = {row["points"]: row for row in summarise_pixel_offsets(points, got_true, predicted)}
+    assert set(rows) == {"30-99", "300+", "all"} and rows["all"]["pixels"] == 3
+    assert rows["all"]["slope_radial"] == pytest.approx(1.0) and rows["all"]["slope_tangential"] == pytest.approx(1.0)
+    assert rows["all"]["median_error_radial"] == pytest.approx(0.0, abs=1e-6)
+    assert math.isnan(rows["300+"]["slope_radial"])  # one pixel: no spread to fit a slope to
+
+
+def test_the_same_offset_for_every_pixel_has_slope_zero():
+    batch, true = offset_batch()
+    constant = head_with_offsets([(1.5, 0.2)] * 5)
+    points, got_true, predicted = pixel_centre_offsets(constant, batch, batch.cls, label=1, min_points=6)
+    rows = {row["points"]: row for row in summarise_pixel_offsets(points, got_true, predicted)}
+    assert rows["all"]["slope_radial"] == pytest.approx(0.0, abs=1e-9)
+    assert rows["all"]["slope_tangential"] == pytest.approx(0.0, abs=1e-9)
+    errors = sorted(abs(1.5 - radial) for radial, _ in true)
+    assert rows["all"]["median_error_radial"] == pytest.approx(errors[1], abs=1e-6)
+    assert rows["all"]["median_true_radial"] == pytest.approx(sorted(r for r, _ in true)[1], abs=1e-6)
+
+
 def test_report_of_a_trained_checkpoint(trained_checkpoint, tmp_path, capsys):
     path, module, _ = trained_checkpoint
     report = localisation_report(path, bandwidths=(1.0, 2.0), scores=("probability", "localised"))
@@ -169,6 +229,9 @@ def test_report_of_a_trained_checkpoint(trained_checkpoint, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "reachable recall" in printed and "relative to its ray" in printed
     assert report["pixel_heading"][-1]["relative_heading_deg"] == "all" and report["pixel_heading"][-1]["pixels"] > 0
+    assert report["pixel_offset"][-1]["points"] == "all"
+    assert report["pixel_offset"][-1]["pixels"] == report["pixel_heading"][-1]["pixels"]
+    assert "slope 1: learned" in printed
     assert set(report["oracle"]) == {"centre", "heading", "dims", "centre+heading"}
     assert all(0.0 <= ap <= 1.0 for ap in report["oracle"].values()) and "set to the truth" in printed
 

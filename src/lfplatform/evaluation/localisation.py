@@ -13,6 +13,10 @@ For one class and difficulty level (LEVEL_1: more than 5 points by default), ove
 - the same, binned by LiDAR points in the box at t = 0, which separates sparse far objects from dense near ones;
 - the t = 0 heading that each of the objects' pixels decodes, its error binned by the true heading relative to
   the pixel's ray (what the head predicts, modulo a half turn): end-on cars (0 degrees) against side-on ones (90);
+- the t = 0 centre offset that each of the objects' pixels predicts (d^x_0, d^y_0: from the pixel's point to the
+  box centre, radial and tangential to its ray), against the true offset, binned by points: the median error and
+  the least-squares slope of the predicted on the true offset (1: each pixel knows where on the object it lies;
+  0: every pixel predicts the same offset, and the cluster's centre is the visible points' centroid shifted by it);
 - AP at the strictest IoU with one part of every detection (centre, heading, dimensions, or centre and heading)
   set to that of the object it overlaps most (IoU > 0.3): which error the strict-IoU AP is lost to, in AP points;
 - optionally AP at the strictest IoU for other decoder settings, every combination of the mean-shift bandwidths
@@ -174,6 +178,62 @@ def summarise_pixel_headings(relative: torch.Tensor, error: torch.Tensor,
     return rows
 
 
+def pixel_centre_offsets(out: Any, batch: Any, pixel_label: torch.Tensor, label: int, min_points: int
+                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The t = 0 centre offset each pixel of a kept object predicts, against the true one, in the pixel's ray frame.
+
+    Args: as :func:`pixel_heading_errors`.
+
+    Returns:
+        points (P,): LiDAR points in the pixel's box at t = 0;
+        true (P, 2), predicted (P, 2): offset from the pixel's point to its box's centre, (radial, tangential) in
+        metres, radial along the pixel's ray (the head's d^x_0, d^y_0). Float64.
+    """
+    from lfplatform.geometry.projection import spherical_coordinates
+
+    pixels = batch.valid[:, 0] & (pixel_label == label) & (batch.obj_index >= 0)
+    b, row, col = torch.nonzero(pixels, as_tuple=True)
+    obj = batch.obj_index[b, row, col]
+    keep = (batch.box_points[b, obj] >= min_points) & batch.box_valid[b, obj, 0]
+    b, row, col, obj = b[keep], row[keep], col[keep], obj[keep]
+    xyz = batch.xyz[b, 0, row, col].to(torch.float64)
+    _, azimuth, _ = spherical_coordinates(xyz)
+    to_ray = rotation_2d(azimuth).transpose(-1, -2)  # (P, 2, 2): BEV -> (radial, tangential)
+    offset = batch.boxes[b, obj, 0, :2].to(torch.float64) - xyz[:, :2]
+    true = (to_ray @ offset.unsqueeze(-1)).squeeze(-1)
+    predicted = out.at_pixels(b, row, col)["displacement"][:, 0].to(torch.float64)
+    return batch.box_points[b, obj].to(torch.float64), true, predicted
+
+
+def _slope(predicted: torch.Tensor, true: torch.Tensor) -> float:
+    """Least-squares slope of predicted on true (NaN when the true values do not vary)."""
+    spread = true - true.mean()
+    denominator = float((spread * spread).sum())
+    return float((spread * (predicted - predicted.mean())).sum()) / denominator if denominator > 0 else math.nan
+
+
+def summarise_pixel_offsets(points: torch.Tensor, true: torch.Tensor, predicted: torch.Tensor,
+                            bins: Sequence[int] = POINT_BINS) -> list[dict[str, Any]]:
+    """Rows per point bin (as :func:`summarise`), then one for all pixels: pixel count, the median true radial
+    offset, the median absolute radial and tangential errors (m) and the slopes of predicted on true."""
+    edges = [*bins, math.inf]
+    groups = [(f"{lo}-{hi - 1}" if hi != math.inf else f"{lo}+", (points >= lo) & (points < hi))
+              for lo, hi in zip(edges[:-1], edges[1:])]
+    groups.append(("all", torch.ones_like(points, dtype=torch.bool)))
+    rows = []
+    for name, mine in groups:
+        if not bool(mine.any()):
+            continue
+        t, p = true[mine], predicted[mine]
+        error = (p - t).abs()
+        rows.append({
+            "points": name, "pixels": int(mine.sum()), "median_true_radial": float(t[:, 0].median()),
+            "median_error_radial": float(error[:, 0].median()), "median_error_tangential": float(error[:, 1].median()),
+            "slope_radial": _slope(p[:, 0], t[:, 0]), "slope_tangential": _slope(p[:, 1], t[:, 1]),
+        })  # fmt: skip
+    return rows
+
+
 def average_precisions(
     detections: Sequence[dict[str, torch.Tensor]], targets: Sequence[dict[str, torch.Tensor]], class_name: str,
     classes: Sequence[str], min_points: int, thresholds: Sequence[float] = IOU_THRESHOLDS,
@@ -243,6 +303,14 @@ def format_report(report: dict[str, Any]) -> str:
     for row in report["pixel_heading"]:
         lines.append(" ".join(f"{row[name]:>20}" if isinstance(row[name], (int, str)) else f"{row[name]:20.3f}"
                               for name in header))
+    lines.append("t = 0 centre offset of each object pixel (point to box centre, radial / tangential to its ray, m), "
+                 "predicted against true; slope 1: learned, 0: the same offset for every pixel:")
+    header = ("points", "pixels", "median_true_radial", "median_error_radial", "median_error_tangential",
+              "slope_radial", "slope_tangential")
+    lines.append(" ".join(f"{name:>23}" for name in header))
+    for row in report["pixel_offset"]:
+        lines.append(" ".join(f"{row[name]:>23}" if isinstance(row[name], (int, str)) else f"{row[name]:23.3f}"
+                              for name in header))
     lines.append(f"AP at {max(IOU_THRESHOLDS):.1f} with one part of each detection set to the truth of the object it "
                  f"overlaps most (IoU > {ORACLE_OVERLAP}): " + ", ".join(
                      f"{part} {100 * ap:.1f} %" for part, ap in report["oracle"].items()))
@@ -273,7 +341,7 @@ def localisation_report(
         raise UserError(f"--split {split}: use val (for choosing anything) or test")
     datamodule.setup("validate" if split == "val" else "test")
     loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
-    outputs, targets, relative, heading_error = [], [], [], []
+    outputs, targets, relative, heading_error, offsets = [], [], [], [], []
     with torch.no_grad():
         for batch in loader:
             out = module.network(batch)
@@ -283,6 +351,7 @@ def localisation_report(
                                                                min_points)
             relative.append(pixel_relative)
             heading_error.append(pixel_error)
+            offsets.append(pixel_centre_offsets(out, batch, module.class_lookup[batch.cls], label, min_points))
     detections = [frame for out, batch in outputs for frame in module.detect(out, batch)]
     errors = best_detection_errors(detections, targets, label, min_points)
     ap = average_precisions(detections, targets, class_name, classes, min_points)
@@ -293,6 +362,7 @@ def localisation_report(
                              for t in ap},
         "bins": summarise(errors), "decoder": dict(module.postprocess_cfg),
         "pixel_heading": summarise_pixel_headings(torch.cat(relative), torch.cat(heading_error)),
+        "pixel_offset": summarise_pixel_offsets(*(torch.cat(parts) for parts in zip(*offsets))),
         "oracle": oracle_average_precisions(detections, targets, class_name, classes, min_points),
     }  # fmt: skip
     if bandwidths or scores:
