@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -91,6 +92,7 @@ def test_fit_resume_validate_test_predict(tmp_path, dataset_cache):
     assert list((run_dir / "checkpoints").glob("best-*.ckpt"))
     metrics = json.loads((run_dir / "metrics_val.json").read_text())
     assert "AP/vehicle" in metrics and "vehicle/l2@3.0s" in metrics
+    assert all(math.isfinite(metrics[f"pixels/centre_offset_slope_{axis}"]) for axis in ("radial", "tangential"))
     assert (run_dir / "results_val.md").is_file() and (run_dir / "results_val.json").is_file()
     assert "| AP" in fit.stdout or "AP (" in fit.stdout
     assert list((run_dir / "wandb").glob("offline-run-*")), "wandb offline run directory missing"

@@ -11,9 +11,9 @@ import torch
 from lfplatform.data.batch import Batch
 from lfplatform.evaluation.localisation import (
     average_precisions, best_detection_errors, localisation_report, main, oracle_average_precisions,
-    pixel_centre_offsets, pixel_heading_errors, summarise, summarise_pixel_headings, summarise_pixel_offsets,
-    with_true_parts,
+    pixel_heading_errors, summarise, summarise_pixel_headings, summarise_pixel_offsets, with_true_parts,
 )
+from lfplatform.metrics.centre_offsets import pixel_centre_offsets
 from lfplatform.model.outputs import HeadOutput
 
 
@@ -189,7 +189,7 @@ def head_with_offsets(offsets):
 def test_pixel_centre_offsets_in_the_ray_frame_of_the_kept_pixels():
     batch, true = offset_batch()
     learned = head_with_offsets([*true, (0.0, 0.0), (0.0, 0.0)])
-    points, got_true, predicted = pixel_centre_offsets(learned, batch, batch.cls, label=1, min_points=6)
+    points, got_true, predicted = pixel_centre_offsets(learned, batch, batch.cls, min_points=6, label=1)
     assert points.tolist() == [40, 40, 400]
     expected = torch.tensor(true, dtype=torch.float64)
     torch.testing.assert_close(got_true, expected, atol=1e-6, rtol=0)
@@ -204,7 +204,7 @@ def test_pixel_centre_offsets_in_the_ray_frame_of_the_kept_pixels():
 def test_the_same_offset_for_every_pixel_has_slope_zero():
     batch, true = offset_batch()
     constant = head_with_offsets([(1.5, 0.2)] * 5)
-    points, got_true, predicted = pixel_centre_offsets(constant, batch, batch.cls, label=1, min_points=6)
+    points, got_true, predicted = pixel_centre_offsets(constant, batch, batch.cls, min_points=6, label=1)
     rows = {row["points"]: row for row in summarise_pixel_offsets(points, got_true, predicted)}
     assert rows["all"]["slope_radial"] == pytest.approx(0.0, abs=1e-9)
     assert rows["all"]["slope_tangential"] == pytest.approx(0.0, abs=1e-9)

@@ -40,6 +40,7 @@ from lfplatform.decode.postprocess import SCORES
 from lfplatform.geometry.boxes import rotation_2d
 from lfplatform.geometry.iou import bev_iou
 from lfplatform.metrics.ap import BEVAveragePrecision
+from lfplatform.metrics.centre_offsets import offset_slope, pixel_centre_offsets
 
 IOU_THRESHOLDS = (0.3, 0.5, 0.7)
 ORACLE_PARTS = {"centre": (0, 1), "heading": (4,), "dims": (2, 3), "centre+heading": (0, 1, 4)}  # box columns
@@ -178,44 +179,11 @@ def summarise_pixel_headings(relative: torch.Tensor, error: torch.Tensor,
     return rows
 
 
-def pixel_centre_offsets(out: Any, batch: Any, pixel_label: torch.Tensor, label: int, min_points: int
-                         ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The t = 0 centre offset each pixel of a kept object predicts, against the true one, in the pixel's ray frame.
-
-    Args: as :func:`pixel_heading_errors`.
-
-    Returns:
-        points (P,): LiDAR points in the pixel's box at t = 0;
-        true (P, 2), predicted (P, 2): offset from the pixel's point to its box's centre, (radial, tangential) in
-        metres, radial along the pixel's ray (the head's d^x_0, d^y_0). Float64.
-    """
-    from lfplatform.geometry.projection import spherical_coordinates
-
-    pixels = batch.valid[:, 0] & (pixel_label == label) & (batch.obj_index >= 0)
-    b, row, col = torch.nonzero(pixels, as_tuple=True)
-    obj = batch.obj_index[b, row, col]
-    keep = (batch.box_points[b, obj] >= min_points) & batch.box_valid[b, obj, 0]
-    b, row, col, obj = b[keep], row[keep], col[keep], obj[keep]
-    xyz = batch.xyz[b, 0, row, col].to(torch.float64)
-    _, azimuth, _ = spherical_coordinates(xyz)
-    to_ray = rotation_2d(azimuth).transpose(-1, -2)  # (P, 2, 2): BEV -> (radial, tangential)
-    offset = batch.boxes[b, obj, 0, :2].to(torch.float64) - xyz[:, :2]
-    true = (to_ray @ offset.unsqueeze(-1)).squeeze(-1)
-    predicted = out.at_pixels(b, row, col)["displacement"][:, 0].to(torch.float64)
-    return batch.box_points[b, obj].to(torch.float64), true, predicted
-
-
-def _slope(predicted: torch.Tensor, true: torch.Tensor) -> float:
-    """Least-squares slope of predicted on true (NaN when the true values do not vary)."""
-    spread = true - true.mean()
-    denominator = float((spread * spread).sum())
-    return float((spread * (predicted - predicted.mean())).sum()) / denominator if denominator > 0 else math.nan
-
-
 def summarise_pixel_offsets(points: torch.Tensor, true: torch.Tensor, predicted: torch.Tensor,
                             bins: Sequence[int] = POINT_BINS) -> list[dict[str, Any]]:
-    """Rows per point bin (as :func:`summarise`), then one for all pixels: pixel count, the median true radial
-    offset, the median absolute radial and tangential errors (m) and the slopes of predicted on true."""
+    """Rows per point bin (as :func:`summarise`), then one for all pixels of :func:`pixel_centre_offsets`: pixel
+    count, the median true radial offset, the median absolute radial and tangential errors (m) and the slopes of
+    predicted on true (:mod:`lfplatform.metrics.centre_offsets`)."""
     edges = [*bins, math.inf]
     groups = [(f"{lo}-{hi - 1}" if hi != math.inf else f"{lo}+", (points >= lo) & (points < hi))
               for lo, hi in zip(edges[:-1], edges[1:])]
@@ -225,11 +193,11 @@ def summarise_pixel_offsets(points: torch.Tensor, true: torch.Tensor, predicted:
         if not bool(mine.any()):
             continue
         t, p = true[mine], predicted[mine]
-        error = (p - t).abs()
+        error, slope = (p - t).abs(), offset_slope(p, t)
         rows.append({
             "points": name, "pixels": int(mine.sum()), "median_true_radial": float(t[:, 0].median()),
             "median_error_radial": float(error[:, 0].median()), "median_error_tangential": float(error[:, 1].median()),
-            "slope_radial": _slope(p[:, 0], t[:, 0]), "slope_tangential": _slope(p[:, 1], t[:, 1]),
+            "slope_radial": float(slope[0]), "slope_tangential": float(slope[1]),
         })  # fmt: skip
     return rows
 
@@ -351,7 +319,7 @@ def localisation_report(
                                                                min_points)
             relative.append(pixel_relative)
             heading_error.append(pixel_error)
-            offsets.append(pixel_centre_offsets(out, batch, module.class_lookup[batch.cls], label, min_points))
+            offsets.append(pixel_centre_offsets(out, batch, module.class_lookup[batch.cls], min_points, label))
     detections = [frame for out, batch in outputs for frame in module.detect(out, batch)]
     errors = best_detection_errors(detections, targets, label, min_points)
     ap = average_precisions(detections, targets, class_name, classes, min_points)

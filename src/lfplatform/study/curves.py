@@ -7,7 +7,8 @@
 Panels: LEVEL_1 vehicle AP; L2 at 3 s on moving vehicles against the zero-motion reference on the same pairs;
 predicted vs true 3 s displacement on moving and on static vehicles; the t = 0 box errors of the matched vehicles
 (centre, signed length and width, heading); corner miscalibration; the classifier's
-pixel precision and recall; the gradient norm each loss term sends to the shared layers; and the training loss
+pixel precision and recall; the slope of the pixels' predicted on their true t = 0 centre offsets (radial and
+tangential: 1 when each pixel knows where on its object it lies); the gradient norm each loss term sends to the shared layers; and the training loss
 terms. Validation points are where the run validated; ``--json`` writes the same series as numbers. With several
 runs, each panel shows every run's validation series (one colour per run, one line style per metric), so that
 recipes can be compared step by step on the validation split.
@@ -32,6 +33,8 @@ PANELS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("heading error of matched vehicles (deg)", ("val/vehicle/box_error/heading_deg",)),
     ("corner miscalibration", ("val/calibration/miscalibration_along", "val/calibration/miscalibration_cross")),
     ("pixel classifier (p >= 0.5)", ("val/pixels/precision", "val/pixels/recall")),
+    ("pixels' centre offsets, slope of predicted on true", ("val/pixels/centre_offset_slope_radial",
+                                                           "val/pixels/centre_offset_slope_tangential")),
     ("gradient norm on the shared layers", ("train/grad_norm_shared_cls", "train/grad_norm_shared_reg",
                                             "train/grad_norm_shared_heading")),
     ("loss", ("train/loss_cls", "train/loss_reg", "train/loss_heading", "val/loss")),
@@ -65,7 +68,8 @@ def plot_curves(series: dict[str, list[tuple[int, float]]], path: Path, title: s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 5, figsize=(20, 6.5))
+    columns = (len(PANELS) + 1) // 2
+    fig, axes = plt.subplots(2, columns, figsize=(4 * columns, 6.5), squeeze=False)
     for ax, (panel, names) in zip(axes.flat, PANELS):
         for name in names:
             points = series.get(name, [])
@@ -77,7 +81,8 @@ def plot_curves(series: dict[str, list[tuple[int, float]]], path: Path, title: s
         ax.set_xlabel("optimiser step", fontsize=8)
         ax.tick_params(labelsize=7)
         ax.legend(fontsize=6)
-    axes.flat[-1].axis("off")
+    for ax in axes.flat[len(PANELS):]:
+        ax.axis("off")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

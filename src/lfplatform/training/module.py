@@ -20,6 +20,7 @@ from torchmetrics.classification import BinaryPrecision, BinaryRecall
 from lfplatform.data.batch import Batch
 from lfplatform.data.structures import CLASS_NAMES
 from lfplatform.decode.postprocess import detect_objects, resolve_postprocess
+from lfplatform.metrics.centre_offsets import CentreOffsetSlope, pixel_centre_offsets
 from lfplatform.decode.zero_motion import apply_forecast, check_forecast
 from lfplatform.errors import UserError
 from lfplatform.losses import LaserFlowLoss
@@ -156,6 +157,7 @@ class LaserFlowModule(L.LightningModule):
         )
         self.pixel_precision = BinaryPrecision()
         self.pixel_recall = BinaryRecall()
+        self.centre_offset_slope = CentreOffsetSlope()
 
     def frame_targets(self, batch: Batch) -> list[dict[str, torch.Tensor]]:
         """Ground truth per frame in head class indices: boxes (M, 5) at t=0, labels (M,), trajectory
@@ -260,12 +262,16 @@ class LaserFlowModule(L.LightningModule):
 
     def _update_pixel_scores(self, out, batch: Batch) -> None:
         """Classifier precision / recall over the current sweep's valid pixels: object (any foreground class)
-        at probability >= 0.5 against the target class."""
+        at probability >= 0.5 against the target class; and the slope of the predicted on the true t = 0 centre
+        offsets of the headline level's objects' pixels (lfplatform.metrics.centre_offsets)."""
         valid = batch.valid[:, 0]
         foreground_probability = 1.0 - torch.softmax(out.logits.float(), dim=1)[:, 0]
-        target = self.class_lookup[batch.cls] > 0
+        pixel_label = self.class_lookup[batch.cls]
+        target = pixel_label > 0
         self.pixel_precision.update(foreground_probability[valid], target[valid].long())
         self.pixel_recall.update(foreground_probability[valid], target[valid].long())
+        _, true, predicted = pixel_centre_offsets(out, batch, pixel_label, self.levels[self.headline_level])
+        self.centre_offset_slope.update(true, predicted)
 
     def detect(self, out, batch: Batch) -> list[dict[str, torch.Tensor]]:
         """Objects per frame (see lfplatform.decode.postprocess.detect_objects), with frame ids; with
@@ -301,13 +307,15 @@ class LaserFlowModule(L.LightningModule):
             results[f"calibration/miscalibration_{axis}"] = float(torch.nanmean(torch.stack(per_step)))
         results["pixels/precision"] = float(self.pixel_precision.compute())
         results["pixels/recall"] = float(self.pixel_recall.compute())
+        for axis, slope in self.centre_offset_slope.compute().items():
+            results[f"pixels/centre_offset_slope_{axis}"] = float(slope)
         if self._forward_samples:
             results["runtime/forward_ms_per_sample"] = 1000.0 * self._forward_seconds / self._forward_samples
         results["model/parameters"] = float(sum(p.numel() for p in self.network.parameters()))
         self._forward_seconds, self._forward_samples = 0.0, 0
         curves = {k: v.detach().cpu() if torch.is_tensor(v) else v for k, v in calibration.items()}
         for metric in (*self.ap_metrics.values(), *self.forecast_metrics.values(), self.calibration_metric,
-                       self.pixel_precision, self.pixel_recall):
+                       self.pixel_precision, self.pixel_recall, self.centre_offset_slope):
             metric.reset()
         self.evaluation_results = EvaluationResults(stage, self.global_step, results, curves)
         finite = {f"{stage}/{k}": v for k, v in results.items() if v == v}  # NaN: class absent from this split
