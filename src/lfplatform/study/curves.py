@@ -6,10 +6,10 @@
 
 Panels: LEVEL_1 vehicle AP; L2 at 3 s on moving vehicles against the zero-motion reference on the same pairs;
 predicted vs true 3 s displacement on moving and on static vehicles; the t = 0 box errors of the matched vehicles
-(centre, signed length and width, heading); corner miscalibration; the classifier's
-pixel precision and recall; the slope of the pixels' predicted on their true t = 0 centre offsets (radial and
-tangential: 1 when each pixel knows where on its object it lies); the gradient norm each loss term sends to the shared layers; and the training loss
-terms. Validation points are where the run validated; ``--json`` writes the same series as numbers. With several
+(centre, signed length and width, heading); corner miscalibration; the classifier's pixel precision and
+recall; the slope of the pixels' predicted on their true t = 0 centre offsets (radial and tangential: 1 when
+each pixel knows where on its object it lies); the gradient norm each loss term sends to the shared layers; and
+the training loss terms. Validation points are where the run validated; ``--json`` writes the same series as numbers. With several
 runs, each panel shows every run's validation series (one colour per run, one line style per metric), so that
 recipes can be compared step by step on the validation split.
 """

@@ -20,11 +20,13 @@ from torchmetrics.classification import BinaryPrecision, BinaryRecall
 from lfplatform.data.batch import Batch
 from lfplatform.data.structures import CLASS_NAMES
 from lfplatform.decode.postprocess import detect_objects, resolve_postprocess
-from lfplatform.metrics.centre_offsets import CentreOffsetSlope, pixel_centre_offsets
 from lfplatform.decode.zero_motion import apply_forecast, check_forecast
 from lfplatform.errors import UserError
 from lfplatform.losses import LaserFlowLoss
-from lfplatform.metrics import BEVAveragePrecision, ForecastL2AtRecall, RegionOfInterest, TrajectoryCalibration
+from lfplatform.metrics import (
+    BEVAveragePrecision, CentreOffsetSlope, ForecastL2AtRecall, RegionOfInterest, TrajectoryCalibration,
+    pixel_centre_offsets,
+)
 from lfplatform.model.network import LaserFlowNet
 from lfplatform.training.optim import build_optimizer, lr_factor
 
