@@ -40,7 +40,7 @@ from lfplatform.decode.postprocess import SCORES
 from lfplatform.geometry.boxes import rotation_2d
 from lfplatform.geometry.iou import bev_iou
 from lfplatform.metrics.ap import BEVAveragePrecision
-from lfplatform.metrics.centre_offsets import offset_slope, pixel_centre_offsets
+from lfplatform.metrics.centre_offsets import object_pixels, offset_slope, pixel_centre_offsets
 
 IOU_THRESHOLDS = (0.3, 0.5, 0.7)
 ORACLE_PARTS = {"centre": (0, 1), "heading": (4,), "dims": (2, 3), "centre+heading": (0, 1, 4)}  # box columns
@@ -142,11 +142,7 @@ def pixel_heading_errors(out: Any, batch: Any, pixel_label: torch.Tensor, label:
     from lfplatform.geometry.projection import spherical_coordinates
     from lfplatform.geometry.trajectories import decode_trajectories, wrap_half_turn
 
-    pixels = batch.valid[:, 0] & (pixel_label == label) & (batch.obj_index >= 0)
-    b, row, col = torch.nonzero(pixels, as_tuple=True)
-    obj = batch.obj_index[b, row, col]
-    keep = (batch.box_points[b, obj] >= min_points) & batch.box_valid[b, obj, 0]
-    b, row, col, obj = b[keep], row[keep], col[keep], obj[keep]
+    b, row, col, obj = object_pixels(batch, pixel_label, min_points, label)
     xyz = batch.xyz[b, 0, row, col].to(torch.float64)
     _, azimuth, _ = spherical_coordinates(xyz)
     outputs = {name: value.to(torch.float64) for name, value in out.at_pixels(b, row, col).items()}

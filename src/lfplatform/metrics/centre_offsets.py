@@ -25,6 +25,21 @@ from lfplatform.geometry.boxes import rotation_2d
 AXES: tuple[str, str] = ("radial", "tangential")
 
 
+def object_pixels(batch: Any, pixel_label: torch.Tensor, min_points: int | None, label: int | None = None
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Indices (b, row, col, obj), each (P,), of the current sweep's valid pixels on a labelled object that exists
+    at t = 0 and has at least ``min_points`` LiDAR points in its box (None, or a batch without point counts:
+    every object); ``label``: that head class only, None: every foreground class."""
+    pixels = batch.valid[:, 0] & (batch.obj_index >= 0)
+    pixels &= (pixel_label > 0) if label is None else (pixel_label == label)
+    b, row, col = torch.nonzero(pixels, as_tuple=True)
+    obj = batch.obj_index[b, row, col]
+    keep = batch.box_valid[b, obj, 0]
+    if min_points is not None and batch.box_points is not None:
+        keep &= batch.box_points[b, obj] >= min_points
+    return b[keep], row[keep], col[keep], obj[keep]
+
+
 def pixel_centre_offsets(
     out: Any, batch: Any, pixel_label: torch.Tensor, min_points: int | None, label: int | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -34,24 +49,15 @@ def pixel_centre_offsets(
         out: the network's HeadOutput for the batch.
         batch: its Batch (xyz, valid, obj_index (B, H, W), boxes, box_valid, box_points (B, K) or None).
         pixel_label: (B, H, W) head-class index of each pixel (0: background).
-        min_points: objects with fewer LiDAR points in the box at t = 0 are left out (None: keep every object;
-            also when the batch has no point counts).
-        label: the head class to look at; None: every foreground class.
+        min_points, label: which objects' pixels, as :func:`object_pixels`.
 
     Returns:
         points (P,): LiDAR points in the pixel's box at t = 0 (0 where the batch has no counts);
         true (P, 2), predicted (P, 2): offset from the pixel's point to its box's centre, (radial, tangential) in
         metres, radial along the pixel's ray (the head's d^x_0, d^y_0). Float64.
     """
-    pixels = batch.valid[:, 0] & (batch.obj_index >= 0)
-    pixels &= (pixel_label > 0) if label is None else (pixel_label == label)
-    b, row, col = torch.nonzero(pixels, as_tuple=True)
-    obj = batch.obj_index[b, row, col]
-    keep = batch.box_valid[b, obj, 0]
+    b, row, col, obj = object_pixels(batch, pixel_label, min_points, label)
     counts = batch.box_points[b, obj] if batch.box_points is not None else torch.zeros_like(obj)
-    if min_points is not None and batch.box_points is not None:
-        keep &= counts >= min_points
-    b, row, col, obj, counts = b[keep], row[keep], col[keep], obj[keep], counts[keep]
     xy = batch.xyz[b, 0, row, col, :2].to(torch.float64)
     to_ray = rotation_2d(torch.atan2(xy[:, 1], xy[:, 0])).transpose(-1, -2)  # (P, 2, 2): BEV -> radial, tangential
     true = (to_ray @ (batch.boxes[b, obj, 0, :2].to(torch.float64) - xy).unsqueeze(-1)).squeeze(-1)
