@@ -533,6 +533,40 @@ def test_disentangled_box_gradient_equals_the_joint_one_when_only_the_centre_err
         LaserFlowLoss(box_gradient="separate")
 
 
+@pytest.mark.parametrize("mean_gradient", ["kl", "equalised"])
+def test_centre_gradient_weight_scales_the_centres_gradient_only(mean_gradient):
+    """centre_gradient_weight w: same loss value and scale, heading and dims gradients; the displacements'
+    gradient (the centre track's) times w."""
+    pixels = [(0, 0, 1, 0), (0, 1, 5, 1)]
+    gt_scale = torch.full((NUM_STEPS,), 0.2)
+    results = {}
+    for weight in (1.0, 3.0):
+        batch, out = _make_case(TRACKS, pixels, scale=0.2)
+        _shift_along_track(out, batch, (0, 1, 5, 1), 0, 0.6, -0.3)
+        _shift_along_track(out, batch, (0, 0, 1, 0), 2, -0.4, 0.2)
+        _turn_heading(out, (0, 0, 1, 0), 0, math.radians(6.0))
+        with torch.no_grad():
+            out.log_dims[0, 0, 1, 5] += 0.1
+        loss, _ = trajectory_loss(out, batch, batch.cls, gt_scale, mean_gradient=mean_gradient,
+                                  box_gradient="disentangled", centre_gradient_weight=weight)
+        loss.backward()
+        results[weight] = (loss.detach(), out.displacement.grad.clone(), out.rotation.grad.clone(),
+                           out.log_dims.grad.clone(), out.log_scale.grad.clone())
+    (loss_1, disp_1, rot_1, dims_1, scale_1), (loss_3, disp_3, rot_3, dims_3, scale_3) = results.values()
+    assert loss_3.item() == pytest.approx(loss_1.item(), rel=1e-6)
+    assert disp_1.abs().max() > 1e-3 and rot_1.abs().max() > 1e-3 and dims_1.abs().max() > 1e-3
+    assert torch.allclose(disp_3, 3.0 * disp_1, atol=1e-6)
+    for unchanged_3, unchanged_1 in ((rot_3, rot_1), (dims_3, dims_1), (scale_3, scale_1)):
+        assert torch.allclose(unchanged_3, unchanged_1, atol=1e-7)
+    batch, out = _make_case(TRACKS, pixels)
+    with pytest.raises(LossInputError, match="centre_gradient_weight needs box_gradient=disentangled"):
+        trajectory_loss(out, batch, batch.cls, gt_scale, box_gradient="joint", centre_gradient_weight=2.0)
+    with pytest.raises(LossInputError, match="centre_gradient_weight must be a finite weight > 0"):
+        trajectory_loss(out, batch, batch.cls, gt_scale, box_gradient="disentangled", centre_gradient_weight=0.0)
+    with pytest.raises(LossInputError, match="model.loss.centre_gradient_weight needs model.loss.box_gradient"):
+        LaserFlowLoss(box_gradient="joint", centre_gradient_weight=2.0)
+
+
 # ------------------------------------------------------------------------------------ the heading term
 
 

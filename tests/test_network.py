@@ -12,6 +12,7 @@ from omegaconf import OmegaConf
 from lfplatform.data.batch import Batch
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.geometry.projection import project_to_pixels
+from lfplatform.geometry.trajectories import decode_trajectories
 from lfplatform.model.backbone import RangeUNet
 from lfplatform.model.blocks import NetworkInputError
 from lfplatform.model.fusion import EarlyFusion, LateFusion, ProposedFusion, ego_motion_features
@@ -253,6 +254,49 @@ def test_head_rotation_init_frees_only_the_current_heading():
         assert half_angle(rotation)[:, 1:].abs().mean() < 0.05
     with pytest.raises(NetworkInputError, match="rotation_init must be one of azimuth, zero, got 'random'"):
         VehicleHead(16, STEPS, rotation_init="random")
+
+
+def test_head_initial_offset_starts_each_centre_behind_its_point_along_the_ray():
+    torch.manual_seed(0)
+    head = VehicleHead(16, STEPS, initial_offset=1.6).eval()
+    # zero features: the hidden layer gives 0 (batch norm at its initial running statistics, ReLU), so every
+    # output is its bias
+    out = head(torch.zeros(1, 16, H, W))
+    assert torch.allclose(out.displacement[:, 0, 0], torch.full((1, H, W), 1.6))
+    assert torch.equal(out.displacement[:, 0, 1], torch.zeros(1, H, W))
+    assert torch.equal(out.displacement[:, 1:], torch.zeros_like(out.displacement[:, 1:]))
+    xy, azimuth = torch.tensor([[3.0, 4.0]]), torch.tensor([math.atan2(4.0, 3.0)])
+    tracks = decode_trajectories(xy, azimuth, out.log_dims[:, :, 0, 0], out.displacement[:, :, :, 0, 0],
+                                 out.rotation[:, :, :, 0, 0], out.log_scale[:, :, :, 0, 0])
+    # the point lies 5 m out; its box's centre starts 1.6 m further out along the same ray, at every step
+    assert torch.allclose(tracks.centers[0], torch.tensor([[3.0, 4.0]]) * 6.6 / 5.0, atol=1e-5)
+    assert torch.equal(VehicleHead(16, STEPS).eval()(torch.zeros(1, 16, H, W)).displacement,
+                       torch.zeros(1, STEPS, 2, H, W))
+    for bad in (-0.5, float("nan")):
+        with pytest.raises(NetworkInputError, match="initial_offset must be a finite number of metres >= 0"):
+            VehicleHead(16, STEPS, initial_offset=bad)
+
+
+def test_head_motion_scale_keeps_the_initial_outputs_and_scales_only_the_motion_rows():
+    features = torch.randn(2, 16, H, W, generator=torch.Generator().manual_seed(0))
+    torch.manual_seed(0)
+    plain = VehicleHead(16, STEPS)
+    torch.manual_seed(0)
+    scaled = VehicleHead(16, STEPS, motion_scale=4.0)
+    out_plain, out_scaled = plain(features), scaled(features)
+    for name in ("logits", "log_dims", "displacement", "rotation", "log_scale"):
+        assert torch.allclose(getattr(out_scaled, name), getattr(out_plain, name), atol=1e-6), name
+    # the forecast increments move 4x as far per unit change of their weights; the t = 0 offset does not
+    regressor = scaled.regression_branch[-1]
+    motion_row, offset_row = 2 + 2, 2  # d^x_1, d^x_0 (outputs: log dims, then displacement per step and axis)
+    for row, expected in ((motion_row, 4.0), (offset_row, 1.0)):
+        scaled.zero_grad()
+        step, axis = divmod(row - 2, 2)
+        scaled(features).displacement[:, step, axis].sum().backward()
+        hidden = scaled.regression_branch[:-1](features).sum(dim=(0, 2, 3))
+        assert torch.allclose(regressor.weight.grad[row, :, 0, 0], expected * hidden, rtol=1e-4)
+    with pytest.raises(NetworkInputError, match="motion_scale must be a finite number of metres > 0"):
+        VehicleHead(16, STEPS, motion_scale=0.0)
 
 
 def test_build_network_rejects_bad_configs_and_mismatched_batches(monkeypatch):

@@ -24,3 +24,4 @@ object_weight_cap: 20
 mean_gradient: equalised   # kl (the paper's) | equalised
 box_gradient: disentangled # joint (the paper's) | disentangled (docs/results.md, "The 450-step fit")
 heading_weight: 1.0      # L1 on the t = 0 rotation output (losses/heading.py); 0: off, as in the paper
+centre_gradient_weight: 1.0  # disentangled only: the centres' gradient times this (same loss value)

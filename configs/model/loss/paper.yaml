@@ -9,3 +9,4 @@ object_weight_cap: 20
 mean_gradient: kl          # the KL as it stands (the means' gradient is 1/b times a factor)
 box_gradient: joint        # the corner loss as it stands
 heading_weight: 0.0      # no such term in the paper
+centre_gradient_weight: 1.0  # disentangled only: the centres' gradient times this (same loss value)

@@ -42,6 +42,7 @@ class LaserFlowLoss(nn.Module):
             trained on their own corners with the other parts at the ground truth, same loss value).
         heading_weight: weight of the L1 term on the t = 0 rotation output (:mod:`lfplatform.losses.heading`),
             added to the total as is; 0 (the paper's objective) leaves it out of the gradient.
+        centre_gradient_weight: with ``disentangled``, the box centres' gradient times this (same loss value).
 
     The paper's values are ``configs/model/loss/paper.yaml`` (lambda 4, valid, object); the CPU recipe is
     ``configs/model/loss/cpu.yaml``.
@@ -58,6 +59,7 @@ class LaserFlowLoss(nn.Module):
         mean_gradient: str = "kl",
         box_gradient: str = "joint",
         heading_weight: float = 0.0,
+        centre_gradient_weight: float = 1.0,
     ) -> None:
         super().__init__()
         if lambda_reg < 0:
@@ -80,6 +82,14 @@ class LaserFlowLoss(nn.Module):
         if not (math.isfinite(heading_weight) and heading_weight >= 0):
             raise LossConfigError(f"model.loss.heading_weight must be a finite weight >= 0, got {heading_weight}")
         self.heading_weight = float(heading_weight)
+        if not (math.isfinite(centre_gradient_weight) and centre_gradient_weight > 0):
+            raise LossConfigError(f"model.loss.centre_gradient_weight must be a finite weight > 0, got {centre_gradient_weight}")
+        if box_gradient == "joint" and centre_gradient_weight != 1.0:
+            raise LossConfigError(
+                "model.loss.centre_gradient_weight needs model.loss.box_gradient=disentangled; set it to 1 or "
+                "choose disentangled"
+            )
+        self.centre_gradient_weight = float(centre_gradient_weight)
         self.cls_normalizer = cls_normalizer
         self.mean_gradient, self.box_gradient = mean_gradient, box_gradient
         self.object_weight, self.object_weight_cap = object_weight, int(object_weight_cap)
@@ -112,6 +122,7 @@ class LaserFlowLoss(nn.Module):
             object_weight_cap=self.object_weight_cap,
             mean_gradient=self.mean_gradient,
             box_gradient=self.box_gradient,
+            centre_gradient_weight=self.centre_gradient_weight,
         )
         heading = heading_vector_loss(out, batch, cls_target, self.object_weight, self.object_weight_cap)
         total = cls + self.lambda_reg * reg
@@ -123,5 +134,6 @@ class LaserFlowLoss(nn.Module):
         return (
             f"lambda_reg={self.lambda_reg}, gamma={self.gamma}, uncertainty={self.uncertainty}, "
             f"cls_normalizer={self.cls_normalizer}, object_weight={self.object_weight}, cap={self.object_weight_cap}, "
-            f"mean_gradient={self.mean_gradient}, box_gradient={self.box_gradient}, heading_weight={self.heading_weight}"
+            f"mean_gradient={self.mean_gradient}, box_gradient={self.box_gradient}, heading_weight={self.heading_weight}, "
+            f"centre_gradient_weight={self.centre_gradient_weight}"
         )

@@ -114,6 +114,7 @@ def trajectory_loss(
     object_weight_cap: int = 20,
     mean_gradient: str = "kl",
     box_gradient: str = "joint",
+    centre_gradient_weight: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """L_reg over the foreground pixels of a batch.
 
@@ -137,6 +138,8 @@ def trajectory_loss(
         box_gradient: "joint" (the paper's corner loss) or "disentangled" (each of centre, heading and dims
             gets the gradient of its own corners with the other parts at the ground truth; same loss value and
             scale gradients; see the module docstring).
+        centre_gradient_weight: ``disentangled`` only: the centres' gradient (at every step) times this, the
+            heading's and the dims' as they are; the loss value does not change. 1 with ``joint``.
 
     Returns:
         loss: scalar sum_{o,t} w_t v_ot l_ot / sum_{o,t} v_ot, l_ot the object's (pixel-averaged) loss at
@@ -156,6 +159,13 @@ def trajectory_loss(
         raise LossInputError(f"trajectory_loss: mean_gradient must be one of {', '.join(MEAN_GRADIENTS)}, got {mean_gradient!r}")
     if box_gradient not in BOX_GRADIENTS:
         raise LossInputError(f"trajectory_loss: box_gradient must be one of {', '.join(BOX_GRADIENTS)}, got {box_gradient!r}")
+    if not (math.isfinite(centre_gradient_weight) and centre_gradient_weight > 0):
+        raise LossInputError(f"trajectory_loss: centre_gradient_weight must be a finite weight > 0, got {centre_gradient_weight}")
+    if box_gradient == "joint" and centre_gradient_weight != 1.0:
+        raise LossInputError(
+            "trajectory_loss: centre_gradient_weight needs box_gradient=disentangled (the joint corners do not "
+            "separate the centre's gradient); set it to 1 or use disentangled"
+        )
     if uncertainty and gt_scale is None:
         raise LossInputError("trajectory_loss: uncertainty=True needs gt_scale (T+1,); pass curriculum.gt_scale()")
     num_objects = batch.boxes.shape[1]
@@ -188,17 +198,19 @@ def trajectory_loss(
         """(P, T+1, 4, 2) corner errors of the box (centers, dims, yaw), along / cross the predicted track."""
         return torch.einsum("ptkij,ptkj->ptki", to_track, box_corners(centers, dims, yaw) - gt_corners)
 
-    def part_errors(centers: torch.Tensor, dims: torch.Tensor | None, yaw: torch.Tensor) -> list[torch.Tensor]:
-        """The corner errors whose gradients train the box: the joint box's, or one per part with the other
-        parts at the ground truth (``disentangled``; dims None: the dims get no gradient)."""
+    def part_errors(centers: torch.Tensor, dims: torch.Tensor | None,
+                    yaw: torch.Tensor) -> list[tuple[float, torch.Tensor]]:
+        """(gradient weight, corner errors) whose gradients train the box: the joint box's, or one per part with
+        the other parts at the ground truth (``disentangled``; dims None: the dims get no gradient)."""
         if box_gradient == "joint":
-            return [track_error(centers, dims, yaw)]
-        parts = [track_error(centers, gt_dims, gt_yaw), track_error(gt_centers, gt_dims, yaw)]
-        return parts + ([track_error(gt_centers, dims, gt_yaw)] if dims is not None else [])
+            return [(1.0, track_error(centers, dims, yaw))]
+        parts = [(centre_gradient_weight, track_error(centers, gt_dims, gt_yaw)),
+                 (1.0, track_error(gt_centers, gt_dims, yaw))]
+        return parts + ([(1.0, track_error(gt_centers, dims, gt_yaw))] if dims is not None else [])
 
-    def gradient_only(divergence, errors: list[torch.Tensor]) -> torch.Tensor:
-        """Zero in value; the gradient of ``divergence`` at each of ``errors``."""
-        return sum(divergence(e) - divergence(e.detach()) for e in errors)
+    def gradient_only(divergence, parts: list[tuple[float, torch.Tensor]]) -> torch.Tensor:
+        """Zero in value; the gradient of ``divergence`` at each part's errors, times the part's weight."""
+        return sum(weight * (divergence(e) - divergence(e.detach())) for weight, e in parts)
 
     error = track_error(traj.centers, pred_dims, traj.yaw)
     if uncertainty:

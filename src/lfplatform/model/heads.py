@@ -42,6 +42,11 @@ class PredictionHead(nn.Module):
             (0, 0), so each pixel's heading starts wherever its small random weights point. The corner loss peaks
             at 90 degrees of heading error (boxes are symmetric under a half turn), so with ``azimuth`` the pixels
             of a car seen side-on start on that peak (see :mod:`lfplatform.losses.heading`).
+        initial_offset: metres the t = 0 centre offset starts at along the point's ray (d^x_0; d^y_0 starts at
+            0): a box's centre lies behind the surface its points are on, so 0 puts every centre on its point.
+        motion_scale: metres of each forecast step's displacement (d_t, t >= 1) per unit of the network's
+            output. The increments are metres per step (up to several for a moving car) while the other outputs
+            are of order one; a scale > 1 lets the last layer reach them with proportionally smaller weights.
 
     forward: features (B, F, H, W) -> HeadOutput with C = len(classes).
     """
@@ -57,6 +62,8 @@ class PredictionHead(nn.Module):
         initial_dims: Sequence[float] = (4.5, 1.9),
         initial_scale: float = 1.0,
         rotation_init: str = "azimuth",
+        initial_offset: float = 0.0,
+        motion_scale: float = 1.0,
     ) -> None:
         super().__init__()
         name = type(self).__name__
@@ -75,6 +82,11 @@ class PredictionHead(nn.Module):
             raise NetworkInputError(
                 f"{name}: initial_dims must be two positive metres (length, width) and initial_scale positive"
             )
+        if not math.isfinite(float(initial_offset)) or float(initial_offset) < 0:
+            raise NetworkInputError(f"{name}: initial_offset must be a finite number of metres >= 0, got {initial_offset!r}")
+        if not math.isfinite(float(motion_scale)) or float(motion_scale) <= 0:
+            raise NetworkInputError(f"{name}: motion_scale must be a finite number of metres > 0, got {motion_scale!r}")
+        self.motion_scale = float(motion_scale)
         if rotation_init not in ROTATION_INITS:
             raise NetworkInputError(
                 f"{name}: rotation_init must be one of {', '.join(ROTATION_INITS)}, got {rotation_init!r}"
@@ -86,10 +98,11 @@ class PredictionHead(nn.Module):
             ConvBNReLU(in_channels, hidden_channels),
             nn.Conv2d(hidden_channels, 2 + _PER_STEP_OUTPUTS * num_time_steps, 1),
         )
-        self._initialise(prior_probability, initial_dims, initial_scale, rotation_init)
+        self._initialise(prior_probability, initial_dims, initial_scale, rotation_init, float(initial_offset))
 
     def _initialise(
-        self, prior_probability: float, initial_dims: tuple[float, float], initial_scale: float, rotation_init: str
+        self, prior_probability: float, initial_dims: tuple[float, float], initial_scale: float, rotation_init: str,
+        initial_offset: float,
     ) -> None:
         classifier, regressor = self.class_branch[-1], self.regression_branch[-1]
         for layer in (classifier, regressor):
@@ -101,6 +114,10 @@ class PredictionHead(nn.Module):
             classifier.bias[1:] = math.log(prior_probability / (1.0 - num_foreground * prior_probability))
             regressor.bias[:2] = torch.log(torch.tensor(initial_dims))
             steps = regressor.bias[2:].view(3, self.num_time_steps, 2)  # displacement, rotation, log-scale
+            steps[0, 0, 0] = initial_offset
+            # the motion rows start as small in metres whatever the scale: only their learning rate changes
+            motion_rows = regressor.weight[2:].view(3, self.num_time_steps, 2, -1)[0, 1:]
+            motion_rows /= self.motion_scale
             steps[1, :, 0] = 1.0  # (cos 2 omega, sin 2 omega) = (1, 0): no rotation w.r.t. the azimuth / last step
             if rotation_init == "zero":
                 steps[1, 0, 0] = 0.0
@@ -111,10 +128,13 @@ class PredictionHead(nn.Module):
         steps = self.num_time_steps
         regression = self.regression_branch(features)
         per_step = regression[:, 2:].reshape(b, 3, steps, 2, h, w)
+        displacement = per_step[:, 0]
+        if self.motion_scale != 1.0:
+            displacement = torch.cat([displacement[:, :1], self.motion_scale * displacement[:, 1:]], dim=1)
         return HeadOutput(
             logits=self.class_branch(features),
             log_dims=regression[:, :2],
-            displacement=per_step[:, 0],
+            displacement=displacement,
             rotation=per_step[:, 1],
             log_scale=per_step[:, 2],
         )
