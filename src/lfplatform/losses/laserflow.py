@@ -3,8 +3,6 @@ heading term (``heading_weight``, 0 in the paper's objective)."""
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
@@ -15,6 +13,7 @@ from lfplatform.losses.heading import heading_vector_loss
 from lfplatform.errors import UserError
 from lfplatform.losses.laplace import LossInputError
 from lfplatform.losses.trajectory import BOX_GRADIENTS, MEAN_GRADIENTS, OBJECT_WEIGHTS, trajectory_loss
+from lfplatform.model.blocks import finite_real
 from lfplatform.model.outputs import HeadOutput
 
 
@@ -62,10 +61,10 @@ class LaserFlowLoss(nn.Module):
         centre_gradient_weight: float = 1.0,
     ) -> None:
         super().__init__()
-        if lambda_reg < 0:
-            raise LossConfigError(f"model.loss.lambda_reg must be >= 0, got {lambda_reg}")
-        if gamma < 0:
-            raise LossConfigError(f"model.loss.gamma must be >= 0, got {gamma}")
+        if not finite_real(lambda_reg) >= 0:
+            raise LossConfigError(f"model.loss.lambda_reg must be a finite number >= 0, got {lambda_reg!r}")
+        if not finite_real(gamma) >= 0:
+            raise LossConfigError(f"model.loss.gamma must be a finite number >= 0, got {gamma!r}")
         self.lambda_reg = float(lambda_reg)
         self.gamma = float(gamma)
         self.uncertainty = bool(uncertainty)
@@ -79,11 +78,13 @@ class LaserFlowLoss(nn.Module):
             raise LossConfigError(f"model.loss.mean_gradient must be one of {', '.join(MEAN_GRADIENTS)}, got {mean_gradient!r}")
         if box_gradient not in BOX_GRADIENTS:
             raise LossConfigError(f"model.loss.box_gradient must be one of {', '.join(BOX_GRADIENTS)}, got {box_gradient!r}")
-        if not (math.isfinite(heading_weight) and heading_weight >= 0):
-            raise LossConfigError(f"model.loss.heading_weight must be a finite weight >= 0, got {heading_weight}")
+        if not finite_real(heading_weight) >= 0:
+            raise LossConfigError(f"model.loss.heading_weight must be a finite weight >= 0, got {heading_weight!r}")
         self.heading_weight = float(heading_weight)
-        if not (math.isfinite(centre_gradient_weight) and centre_gradient_weight > 0):
-            raise LossConfigError(f"model.loss.centre_gradient_weight must be a finite weight > 0, got {centre_gradient_weight}")
+        if not finite_real(centre_gradient_weight) > 0:
+            raise LossConfigError(
+                f"model.loss.centre_gradient_weight must be a finite weight > 0, got {centre_gradient_weight!r}"
+            )
         if box_gradient == "joint" and centre_gradient_weight != 1.0:
             raise LossConfigError(
                 "model.loss.centre_gradient_weight needs model.loss.box_gradient=disentangled; set it to 1 or "

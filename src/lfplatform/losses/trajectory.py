@@ -55,6 +55,7 @@ from lfplatform.geometry.boxes import box_corners, rotation_2d
 from lfplatform.geometry.projection import spherical_coordinates
 from lfplatform.geometry.trajectories import decode_trajectories
 from lfplatform.losses.laplace import LossInputError, laplace_kl_from_log_scales
+from lfplatform.model.blocks import finite_real
 from lfplatform.model.outputs import HeadOutput
 
 OBJECT_WEIGHTS = ("object", "capped", "pixel")
@@ -159,7 +160,7 @@ def trajectory_loss(
         raise LossInputError(f"trajectory_loss: mean_gradient must be one of {', '.join(MEAN_GRADIENTS)}, got {mean_gradient!r}")
     if box_gradient not in BOX_GRADIENTS:
         raise LossInputError(f"trajectory_loss: box_gradient must be one of {', '.join(BOX_GRADIENTS)}, got {box_gradient!r}")
-    if not (math.isfinite(centre_gradient_weight) and centre_gradient_weight > 0):
+    if not finite_real(centre_gradient_weight) > 0:
         raise LossInputError(f"trajectory_loss: centre_gradient_weight must be a finite weight > 0, got {centre_gradient_weight}")
     if box_gradient == "joint" and centre_gradient_weight != 1.0:
         raise LossInputError(

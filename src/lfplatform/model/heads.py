@@ -17,7 +17,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from lfplatform.model.blocks import ConvBNReLU, NetworkInputError, require_positive_int
+from lfplatform.model.blocks import ConvBNReLU, NetworkInputError, finite_real, require_positive_int
 from lfplatform.model.outputs import HeadOutput
 from lfplatform.registry import HEAD
 
@@ -82,9 +82,9 @@ class PredictionHead(nn.Module):
             raise NetworkInputError(
                 f"{name}: initial_dims must be two positive metres (length, width) and initial_scale positive"
             )
-        if not math.isfinite(float(initial_offset)) or float(initial_offset) < 0:
+        if not finite_real(initial_offset) >= 0:
             raise NetworkInputError(f"{name}: initial_offset must be a finite number of metres >= 0, got {initial_offset!r}")
-        if not math.isfinite(float(motion_scale)) or float(motion_scale) <= 0:
+        if not finite_real(motion_scale) > 0:
             raise NetworkInputError(f"{name}: motion_scale must be a finite number of metres > 0, got {motion_scale!r}")
         self.motion_scale = float(motion_scale)
         if rotation_init not in ROTATION_INITS:
