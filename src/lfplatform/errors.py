@@ -11,9 +11,19 @@ A message says what is wrong and how to fix it, in one line.
 
 from __future__ import annotations
 
+import math
+import numbers
 import re
 
 USER_ERROR_EXIT_CODE = 2
+
+
+def finite_real(value: object) -> float:
+    """``value`` as a float if it is a finite real number (not a bool), else NaN, which fails every comparison:
+    a config check ``if not finite_real(x) >= 0`` refuses strings, NaN and infinities alike."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(float(value)):
+        return math.nan
+    return float(value)
 
 
 class UserError(Exception):

@@ -10,10 +10,9 @@ from lfplatform.curriculum.curricula import Curriculum
 from lfplatform.data.batch import Batch
 from lfplatform.losses.focal import NORMALIZERS, focal_loss
 from lfplatform.losses.heading import heading_vector_loss
-from lfplatform.errors import UserError
+from lfplatform.errors import UserError, finite_real
 from lfplatform.losses.laplace import LossInputError
 from lfplatform.losses.trajectory import BOX_GRADIENTS, MEAN_GRADIENTS, OBJECT_WEIGHTS, trajectory_loss
-from lfplatform.model.blocks import finite_real
 from lfplatform.model.outputs import HeadOutput
 
 

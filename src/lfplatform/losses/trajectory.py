@@ -51,11 +51,11 @@ import math
 import torch
 
 from lfplatform.data.batch import Batch
+from lfplatform.errors import finite_real
 from lfplatform.geometry.boxes import box_corners, rotation_2d
 from lfplatform.geometry.projection import spherical_coordinates
 from lfplatform.geometry.trajectories import decode_trajectories
 from lfplatform.losses.laplace import LossInputError, laplace_kl_from_log_scales
-from lfplatform.model.blocks import finite_real
 from lfplatform.model.outputs import HeadOutput
 
 OBJECT_WEIGHTS = ("object", "capped", "pixel")

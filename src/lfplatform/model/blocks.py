@@ -6,8 +6,6 @@ much wider than it is tall.
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import nn
 
@@ -23,14 +21,6 @@ def require_positive_int(value: object, name: str, owner: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 1:
         raise NetworkInputError(f"{owner}: {name} must be an integer >= 1, got {value!r}")
     return value
-
-
-def finite_real(value: object) -> float:
-    """``value`` as a float if it is a finite real number (not a bool), else NaN, which fails every comparison:
-    a config check ``if not finite_real(x) >= 0`` refuses strings, NaN and infinities alike."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(float(value)):
-        return math.nan
-    return float(value)
 
 
 class ConvBNReLU(nn.Sequential):

@@ -17,7 +17,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from lfplatform.model.blocks import ConvBNReLU, NetworkInputError, finite_real, require_positive_int
+from lfplatform.errors import finite_real
+from lfplatform.model.blocks import ConvBNReLU, NetworkInputError, require_positive_int
 from lfplatform.model.outputs import HeadOutput
 from lfplatform.registry import HEAD
 

@@ -13,7 +13,7 @@ from typing import Any, Mapping
 
 from omegaconf import DictConfig, OmegaConf
 
-from lfplatform.errors import UserError, near_keys
+from lfplatform.errors import UserError, finite_real, near_keys
 
 OPTIMIZERS = ("adamw", "adam")
 DECAYS = ("cosine", "exponential", "constant")
@@ -26,11 +26,10 @@ class ConfigCheckError(UserError, ValueError):
 def _number(key: str, value: Any, low: float | None = None, high: float | None = None, *, low_open: bool = False,
             integer: bool = False) -> float:
     kind = "an integer" if integer else "a number"
-    wrong_type = isinstance(value, bool) or not isinstance(value, numbers.Real) or (
-        integer and not isinstance(value, numbers.Integral))
-    if wrong_type or not math.isfinite(float(value)):
+    number = finite_real(value)
+    if math.isnan(number) or (integer and not isinstance(value, numbers.Integral)):
         raise ConfigCheckError(f"{key} must be {kind}, got {value!r}")
-    value = float(value)
+    value = number
     too_low = low is not None and (value <= low if low_open else value < low)
     if too_low or (high is not None and value > high):
         lo = "" if low is None else f"{'(' if low_open else '['}{low:g}"
