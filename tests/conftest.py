@@ -9,6 +9,10 @@ from pathlib import Path
 
 import pytest
 
+# The suite runs CLI subprocesses and DDP ranks beside its own process on few cores: OpenMP threads sleep at
+# barriers instead of spinning (lfplatform/__init__.py; set before anything here imports torch).
+os.environ.setdefault("LFPLATFORM_OMP_PASSIVE", "1")
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 LFPLATFORM = str(Path(sys.executable).with_name("lfplatform"))

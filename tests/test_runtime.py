@@ -132,10 +132,18 @@ def test_configure_network_sets_threads_and_format():
 
 
 @pytest.mark.parametrize(
-    ("environment", "expected"),
-    [({}, "PASSIVE"), ({"LFPLATFORM_OMP_PASSIVE": "0"}, "unset"), ({"OMP_WAIT_POLICY": "ACTIVE"}, "ACTIVE")],
+    ("environment", "expected", "set_here"),
+    [
+        ({}, "unset", False),
+        ({"LFPLATFORM_OMP_PASSIVE": "0"}, "unset", False),
+        ({"LFPLATFORM_OMP_PASSIVE": "1"}, "PASSIVE", True),
+        ({"LFPLATFORM_OMP_PASSIVE": "True"}, "PASSIVE", True),
+        ({"LFPLATFORM_OMP_PASSIVE": "sleep"}, "unset", False),
+        ({"OMP_WAIT_POLICY": "ACTIVE"}, "ACTIVE", False),
+        ({"OMP_WAIT_POLICY": "ACTIVE", "LFPLATFORM_OMP_PASSIVE": "1"}, "ACTIVE", False),
+    ],
 )
-def test_importing_lfplatform_makes_openmp_threads_sleep_unless_told_otherwise(environment, expected):
+def test_importing_lfplatform_leaves_openmp_its_wait_policy_unless_told_to_sleep(environment, expected, set_here):
     import os
     import subprocess
     import sys
@@ -144,7 +152,10 @@ def test_importing_lfplatform_makes_openmp_threads_sleep_unless_told_otherwise(e
     code = "import os, lfplatform; print(os.environ.get('OMP_WAIT_POLICY', 'unset'), lfplatform.OMP_WAIT_POLICY_SET)"
     done = subprocess.run([sys.executable, "-c", code], env={**env, **environment}, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.split() == [expected, str(expected == "PASSIVE" and not environment)]
+    assert done.stdout.split() == [expected, str(set_here)]
+    # a value that is neither on nor off is named, not silently read as one of them
+    named = "LFPLATFORM_OMP_PASSIVE='sleep' is not 0 or 1" in done.stderr
+    assert named == (environment.get("LFPLATFORM_OMP_PASSIVE") == "sleep")
 
 
 def test_networks_under_sixteen_channels_stay_nchw(caplog):

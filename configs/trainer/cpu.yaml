@@ -1,10 +1,11 @@
 # Lightning Trainer arguments (passed through as keyword arguments). Sized so that bare `lfplatform fit`
-# (data generation included) finishes within 15 minutes on 2 CPU cores.
+# (data generation included) finishes within 15 minutes on 2 CPU cores: with 600 steps it took 847 s alone
+# on a 2-core AMD EPYC (docs/results.md, "The 600-step fit").
 accelerator: cpu
 devices: 1
-max_steps: 450
+max_steps: 600
 max_epochs: -1
-val_check_interval: 450      # in optimiser steps (check_val_every_n_epoch: null); the last step is validated
+val_check_interval: 600      # in optimiser steps (check_val_every_n_epoch: null); the last step is validated
 check_val_every_n_epoch: null
 limit_val_batches: 25
 num_sanity_val_steps: 0

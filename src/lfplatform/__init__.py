@@ -4,13 +4,19 @@ import os as _os
 
 __version__ = "0.1.0"
 
-# OpenMP threads that wait at the end of a parallel region sleep instead of spinning (libgomp reads this when
-# torch is loaded, so it has to be set before `import torch`). On a machine with as many cores as intra-op
-# threads that also runs DataLoader workers or other jobs, spinning threads take the cores the others need and
-# a pre-empted thread stalls every barrier (docs/benchmarks.md: the training throughput). An OMP_WAIT_POLICY
-# already in the environment wins; LFPLATFORM_OMP_PASSIVE=0 leaves OpenMP's own default.
+# OpenMP's wait policy is libgomp's own unless LFPLATFORM_OMP_PASSIVE=1 (libgomp reads it when torch is loaded, so
+# it has to be set before `import torch`). Threads that spin briefly at the end of a parallel region train 1.2x
+# faster on a machine of their own (docs/benchmarks.md, "Which lever gave what"); on one shared with other
+# compute jobs a pre-empted thread stalls every barrier, and LFPLATFORM_OMP_PASSIVE=1 makes them sleep instead
+# (the test suite does: tests/conftest.py). An OMP_WAIT_POLICY already in the environment wins.
 # OMP_WAIT_POLICY_SET tells whether it was set here (a child process of a different setting must drop it).
-OMP_WAIT_POLICY_SET = _os.environ.get("LFPLATFORM_OMP_PASSIVE", "1") != "0" and "OMP_WAIT_POLICY" not in _os.environ
+_omp_passive = _os.environ.get("LFPLATFORM_OMP_PASSIVE", "0").strip().lower()
+if _omp_passive not in ("0", "1", "false", "true", "no", "yes", "off", "on", ""):
+    import warnings as _warnings
+
+    _warnings.warn(f"LFPLATFORM_OMP_PASSIVE={_omp_passive!r} is not 0 or 1: OpenMP's wait policy is left as it is; "
+                   "set LFPLATFORM_OMP_PASSIVE=1 to make its threads sleep at barriers", stacklevel=2)
+OMP_WAIT_POLICY_SET = _omp_passive in ("1", "true", "yes", "on") and "OMP_WAIT_POLICY" not in _os.environ
 if OMP_WAIT_POLICY_SET:
     _os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
 

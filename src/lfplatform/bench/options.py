@@ -85,8 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
         f"{QUICK_DEFAULTS['train_rounds']})")
     add("--train-variants", default="current,levers_off,baseline",
         help="training variants besides current (this checkout as configured), from: levers_off (the speed "
-             "levers off: %s and LFPLATFORM_OMP_PASSIVE=0), nhwc_off (only the first), spinning_omp (only the "
-             "second), one_thread (trainer.runtime.intra_op_threads=1), loader_nice (trainer.runtime.loader_nice=10), "
+             "levers off: %s), passive_omp (LFPLATFORM_OMP_PASSIVE=1: OpenMP threads sleep at barriers), "
+             "one_thread (trainer.runtime.intra_op_threads=1), loader_nice (trainer.runtime.loader_nice=10), "
              "compile (trainer.runtime.compile=true), bf16 (%s), baseline (the checkout given by --baseline) "
              "(default: current,levers_off,baseline)" % (" ".join(LEVERS_OFF), " ".join(BF16)))
     add("--baseline", default=None,

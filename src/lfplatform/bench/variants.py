@@ -6,18 +6,16 @@ checkout, or run another checkout (``baseline``, ``--baseline DIR``) with its ow
 
 from __future__ import annotations
 
-# The in-tree switch back to the code paths before the speed work (issue 14): NCHW convolutions and OpenMP's
-# own wait policy (lfplatform/__init__.py sets OMP_WAIT_POLICY=PASSIVE otherwise).
+# The in-tree switch back to the code paths before the speed work (issue 14): NCHW convolutions.
 LEVERS_OFF = ("trainer.runtime.channels_last=false",)
-LEVERS_OFF_ENV = {"LFPLATFORM_OMP_PASSIVE": "0"}
+PASSIVE_OMP_ENV = {"LFPLATFORM_OMP_PASSIVE": "1"}  # OpenMP threads sleep at barriers (lfplatform/__init__.py)
 BF16 = ("trainer.precision=bf16-mixed",)  # Lightning's bf16 autocast (CPU: oneDNN's AVX512-BF16 / AMX kernels)
 # name -> (Hydra overrides, environment) of the variants run on this checkout
 TREE_VARIANTS: dict[str, tuple[tuple[str, ...], dict[str, str]]] = {
     "current": ((), {}),
-    "levers_off": (LEVERS_OFF, LEVERS_OFF_ENV),
+    "levers_off": (LEVERS_OFF, {}),
     "one_thread": (("trainer.runtime.intra_op_threads=1",), {}),
-    "spinning_omp": ((), LEVERS_OFF_ENV),
-    "nhwc_off": (LEVERS_OFF, {}),
+    "passive_omp": ((), PASSIVE_OMP_ENV),
     "loader_nice": (("trainer.runtime.loader_nice=10",), {}),
     "compile": (("trainer.runtime.compile=true",), {}),
     "bf16": (BF16, {}),
@@ -25,9 +23,8 @@ TREE_VARIANTS: dict[str, tuple[tuple[str, ...], dict[str, str]]] = {
 TRAIN_VARIANTS = (*TREE_VARIANTS, "baseline")
 VARIANT_LABELS = {
     "current": "this checkout, as configured",
-    "levers_off": "this checkout, speed levers off (%s, LFPLATFORM_OMP_PASSIVE=0)" % " ".join(LEVERS_OFF),
-    "nhwc_off": "this checkout, %s" % " ".join(LEVERS_OFF),
-    "spinning_omp": "this checkout, LFPLATFORM_OMP_PASSIVE=0 (OpenMP's default wait policy)",
+    "levers_off": "this checkout, speed levers off (%s)" % " ".join(LEVERS_OFF),
+    "passive_omp": "this checkout, LFPLATFORM_OMP_PASSIVE=1 (OpenMP threads sleep at barriers)",
     "one_thread": "this checkout, trainer.runtime.intra_op_threads=1",
     "loader_nice": "this checkout, trainer.runtime.loader_nice=10",
     "compile": "this checkout, trainer.runtime.compile=true",
