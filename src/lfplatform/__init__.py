@@ -10,13 +10,14 @@ __version__ = "0.1.0"
 # compute jobs a pre-empted thread stalls every barrier, and LFPLATFORM_OMP_PASSIVE=1 makes them sleep instead
 # (the test suite does: tests/conftest.py). An OMP_WAIT_POLICY already in the environment wins.
 # OMP_WAIT_POLICY_SET tells whether it was set here (a child process of a different setting must drop it).
+_OMP_PASSIVE_ON, _OMP_PASSIVE_OFF = ("1", "true", "yes", "on"), ("0", "false", "no", "off", "")
 _omp_passive = _os.environ.get("LFPLATFORM_OMP_PASSIVE", "0").strip().lower()
-if _omp_passive not in ("0", "1", "false", "true", "no", "yes", "off", "on", ""):
+if _omp_passive not in _OMP_PASSIVE_ON + _OMP_PASSIVE_OFF:
     import warnings as _warnings
 
     _warnings.warn(f"LFPLATFORM_OMP_PASSIVE={_omp_passive!r} is not 0 or 1: OpenMP's wait policy is left as it is; "
                    "set LFPLATFORM_OMP_PASSIVE=1 to make its threads sleep at barriers", stacklevel=2)
-OMP_WAIT_POLICY_SET = _omp_passive in ("1", "true", "yes", "on") and "OMP_WAIT_POLICY" not in _os.environ
+OMP_WAIT_POLICY_SET = _omp_passive in _OMP_PASSIVE_ON and "OMP_WAIT_POLICY" not in _os.environ
 if OMP_WAIT_POLICY_SET:
     _os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
 
