@@ -140,6 +140,7 @@ CONFIG_CASES = [
     ("model.loss.lambda_reg=abc", [*FIT, "model.loss.lambda_reg=abc"],
      ["model.loss.lambda_reg must be a finite number >= 0, got 'abc'"]),
     ("head.motion_scale=abc", [*FIT, "head.motion_scale=abc"], ["motion_scale must be a finite number of metres > 0"]),
+    ("head.motion_branch=own", [*FIT, "head.motion_branch=own"], ["motion_branch must be one of shared, separate"]),
     ("centre_gradient_weight with joint",
      [*FIT, "model.loss.box_gradient=joint", "model.loss.centre_gradient_weight=2"],
      ["model.loss.centre_gradient_weight needs model.loss.box_gradient=disentangled"]),

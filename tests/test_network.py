@@ -299,6 +299,28 @@ def test_head_motion_scale_keeps_the_initial_outputs_and_scales_only_the_motion_
         VehicleHead(16, STEPS, motion_scale=0.0)
 
 
+def test_head_separate_motion_branch_starts_as_the_shared_one_and_keeps_the_gradients_apart():
+    features = torch.randn(2, 16, H, W, generator=torch.Generator().manual_seed(0))
+    shared, separate = VehicleHead(16, STEPS).eval(), VehicleHead(16, STEPS, motion_branch="separate").eval()
+    zeros = torch.zeros(1, 16, H, W)  # every output is its bias (see the initial-offset test)
+    for name in ("logits", "log_dims", "displacement", "rotation", "log_scale"):
+        assert torch.equal(getattr(separate(zeros), name), getattr(shared(zeros), name)), name
+    out = separate.train()(features)
+    assert out.displacement.shape == (2, STEPS, 2, H, W) and out.log_scale.shape == (2, STEPS, 2, H, W)
+    # the forecast rows (t >= 1) train only the motion branch, the t = 0 box only the regression branch
+    for rows, trained, untouched in ((slice(1, None), separate.motion_branch, separate.regression_branch),
+                                     (slice(0, 1), separate.regression_branch, separate.motion_branch)):
+        separate.zero_grad()
+        out = separate(features)
+        sum(getattr(out, name)[:, rows].square().sum() for name in ("displacement", "rotation", "log_scale")).backward()
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in trained.parameters())
+        assert all(p.grad is None or not p.grad.any() for p in untouched.parameters())
+    # a head without forecast steps has nothing to separate
+    assert VehicleHead(16, 1, motion_branch="separate").motion_branch is None
+    with pytest.raises(NetworkInputError, match="motion_branch must be one of shared, separate, got 'own'"):
+        VehicleHead(16, STEPS, motion_branch="own")
+
+
 def test_build_network_rejects_bad_configs_and_mismatched_batches(monkeypatch):
     kwargs = dict(in_channels=3, num_sweeps=SWEEPS, num_time_steps=STEPS, sensor=SENSOR)
     with pytest.raises(NetworkInputError, match=r"unknown option\(s\) \['kernels'\] for fusion 'late'"):

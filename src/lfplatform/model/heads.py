@@ -25,10 +25,12 @@ from lfplatform.registry import HEAD
 # Regression channel layout: log_dims (2), displacement (T+1, 2), rotation (T+1, 2), log-scale (T+1, 2).
 _PER_STEP_OUTPUTS = 3 * 2
 ROTATION_INITS = ("azimuth", "zero")
+MOTION_BRANCHES = ("shared", "separate")
 
 
 class PredictionHead(nn.Module):
-    """Classification branch and class-agnostic regression branch, each 3x3 conv-BN-ReLU then 1x1 conv.
+    """Classification branch and class-agnostic regression branch (and, with ``motion_branch="separate"``, a
+    forecast branch), each 3x3 conv-BN-ReLU then 1x1 conv.
 
     Args:
         in_channels: F, backbone channels.
@@ -48,6 +50,10 @@ class PredictionHead(nn.Module):
         motion_scale: metres of each forecast step's displacement (d_t, t >= 1) per unit of the network's
             output. The increments are metres per step (up to several for a moving car) while the other outputs
             are of order one; a scale > 1 lets the last layer reach them with proportionally smaller weights.
+        motion_branch: where the forecast outputs (d_t, rotation and log-scales of t >= 1) come from. ``shared``
+            (the paper's): the regression branch, one hidden layer for the box and its future. ``separate``: a
+            third branch of the same shape, so that the motion's gradient reaches the box's outputs only
+            through the backbone (docs/results.md, "The 600-step fit").
 
     forward: features (B, F, H, W) -> HeadOutput with C = len(classes).
     """
@@ -65,6 +71,7 @@ class PredictionHead(nn.Module):
         rotation_init: str = "azimuth",
         initial_offset: float = 0.0,
         motion_scale: float = 1.0,
+        motion_branch: str = "shared",
     ) -> None:
         super().__init__()
         name = type(self).__name__
@@ -95,10 +102,21 @@ class PredictionHead(nn.Module):
         self.class_branch = nn.Sequential(
             ConvBNReLU(in_channels, hidden_channels), nn.Conv2d(hidden_channels, len(self.classes), 1)
         )
+        if motion_branch not in MOTION_BRANCHES:
+            raise NetworkInputError(
+                f"{name}: motion_branch must be one of {', '.join(MOTION_BRANCHES)}, got {motion_branch!r}"
+            )
+        box_steps = num_time_steps if motion_branch == "shared" else 1
         self.regression_branch = nn.Sequential(
             ConvBNReLU(in_channels, hidden_channels),
-            nn.Conv2d(hidden_channels, 2 + _PER_STEP_OUTPUTS * num_time_steps, 1),
+            nn.Conv2d(hidden_channels, 2 + _PER_STEP_OUTPUTS * box_steps, 1),
         )
+        self.motion_branch = None
+        if motion_branch == "separate" and num_time_steps > 1:
+            self.motion_branch = nn.Sequential(
+                ConvBNReLU(in_channels, hidden_channels),
+                nn.Conv2d(hidden_channels, _PER_STEP_OUTPUTS * (num_time_steps - 1), 1),
+            )
         self._initialise(prior_probability, initial_dims, initial_scale, rotation_init, float(initial_offset))
 
     def _initialise(
@@ -109,15 +127,25 @@ class PredictionHead(nn.Module):
         for layer in (classifier, regressor):
             nn.init.normal_(layer.weight, std=0.01)
             nn.init.zeros_(layer.bias)
+        if self.motion_branch is not None:
+            forecaster = self.motion_branch[-1]
+            nn.init.normal_(forecaster.weight, std=0.01)
+            nn.init.zeros_(forecaster.bias)
+            with torch.no_grad():  # the same start as the shared branch's rows for t >= 1
+                forecaster.weight.view(3, self.num_time_steps - 1, 2, -1)[0] /= self.motion_scale
+                rows = forecaster.bias.view(3, self.num_time_steps - 1, 2)
+                rows[1, :, 0] = 1.0
+                rows[2] = math.log(initial_scale)
         # softmax(0, b, ..., b) gives every foreground class probability pi when b = log(pi / (1 - (C-1) pi))
         num_foreground = len(self.classes) - 1
         with torch.no_grad():
             classifier.bias[1:] = math.log(prior_probability / (1.0 - num_foreground * prior_probability))
             regressor.bias[:2] = torch.log(torch.tensor(initial_dims))
-            steps = regressor.bias[2:].view(3, self.num_time_steps, 2)  # displacement, rotation, log-scale
+            box_steps = 1 if self.motion_branch is not None else self.num_time_steps
+            steps = regressor.bias[2:].view(3, box_steps, 2)  # displacement, rotation, log-scale
             steps[0, 0, 0] = initial_offset
             # the motion rows start as small in metres whatever the scale: only their learning rate changes
-            motion_rows = regressor.weight[2:].view(3, self.num_time_steps, 2, -1)[0, 1:]
+            motion_rows = regressor.weight[2:].view(3, box_steps, 2, -1)[0, 1:]
             motion_rows /= self.motion_scale
             steps[1, :, 0] = 1.0  # (cos 2 omega, sin 2 omega) = (1, 0): no rotation w.r.t. the azimuth / last step
             if rotation_init == "zero":
@@ -128,7 +156,11 @@ class PredictionHead(nn.Module):
         b, _, h, w = features.shape
         steps = self.num_time_steps
         regression = self.regression_branch(features)
-        per_step = regression[:, 2:].reshape(b, 3, steps, 2, h, w)
+        if self.motion_branch is None:
+            per_step = regression[:, 2:].reshape(b, 3, steps, 2, h, w)
+        else:
+            forecast = self.motion_branch(features).reshape(b, 3, steps - 1, 2, h, w)
+            per_step = torch.cat([regression[:, 2:].reshape(b, 3, 1, 2, h, w), forecast], dim=2)
         displacement = per_step[:, 0]
         if self.motion_scale != 1.0:
             displacement = torch.cat([displacement[:, :1], self.motion_scale * displacement[:, 1:]], dim=1)
