@@ -124,33 +124,29 @@ class PredictionHead(nn.Module):
         initial_offset: float,
     ) -> None:
         classifier, regressor = self.class_branch[-1], self.regression_branch[-1]
-        for layer in (classifier, regressor):
+        # the layers with per-step rows (displacement, rotation, log-scale): their first row and its step t
+        step_layers = [(regressor, 2, 0)]
+        if self.motion_branch is not None:
+            step_layers.append((self.motion_branch[-1], 0, 1))
+        for layer in (classifier, *(layer for layer, _, _ in step_layers)):
             nn.init.normal_(layer.weight, std=0.01)
             nn.init.zeros_(layer.bias)
-        if self.motion_branch is not None:
-            forecaster = self.motion_branch[-1]
-            nn.init.normal_(forecaster.weight, std=0.01)
-            nn.init.zeros_(forecaster.bias)
-            with torch.no_grad():  # the same start as the shared branch's rows for t >= 1
-                forecaster.weight.view(3, self.num_time_steps - 1, 2, -1)[0] /= self.motion_scale
-                rows = forecaster.bias.view(3, self.num_time_steps - 1, 2)
-                rows[1, :, 0] = 1.0
-                rows[2] = math.log(initial_scale)
         # softmax(0, b, ..., b) gives every foreground class probability pi when b = log(pi / (1 - (C-1) pi))
         num_foreground = len(self.classes) - 1
         with torch.no_grad():
             classifier.bias[1:] = math.log(prior_probability / (1.0 - num_foreground * prior_probability))
             regressor.bias[:2] = torch.log(torch.tensor(initial_dims))
-            box_steps = 1 if self.motion_branch is not None else self.num_time_steps
-            steps = regressor.bias[2:].view(3, box_steps, 2)  # displacement, rotation, log-scale
-            steps[0, 0, 0] = initial_offset
-            # the motion rows start as small in metres whatever the scale: only their learning rate changes
-            motion_rows = regressor.weight[2:].view(3, box_steps, 2, -1)[0, 1:]
-            motion_rows /= self.motion_scale
-            steps[1, :, 0] = 1.0  # (cos 2 omega, sin 2 omega) = (1, 0): no rotation w.r.t. the azimuth / last step
+            for layer, first_row, first_step in step_layers:
+                steps = layer.bias[first_row:].view(3, -1, 2)
+                # the motion rows start as small in metres whatever the scale: only their learning rate changes
+                motion_rows = layer.weight[first_row:].view(3, steps.shape[1], 2, -1)[0, max(0, 1 - first_step):]
+                motion_rows /= self.motion_scale
+                steps[1, :, 0] = 1.0  # (cos 2 omega, sin 2 omega) = (1, 0): no rotation w.r.t. the azimuth / last step
+                steps[2] = math.log(initial_scale)
+            t0 = regressor.bias[2:].view(3, -1, 2)[:, 0]
+            t0[0, 0] = initial_offset
             if rotation_init == "zero":
-                steps[1, 0, 0] = 0.0
-            steps[2] = math.log(initial_scale)
+                t0[1, 0] = 0.0
 
     def forward(self, features: torch.Tensor) -> HeadOutput:
         b, _, h, w = features.shape
