@@ -230,3 +230,48 @@ def test_localised_score_ranks_tight_clusters_first():
     for bad, match in (({"score": "best"}, "score must be one of"), ({"localisation_tolerance": 0.0}, "> 0 metres")):
         with pytest.raises(DetectionInputError, match=match):
             detect_objects(head, xyz, valid, **bad)
+
+
+def test_motion_gate_holds_the_objects_the_moving_logit_calls_parked():
+    head, xyz, valid, truths = synthetic_head()
+    foreground = head.logits[:, 1:].amax(dim=1) > 6.0
+    moving_logit = torch.zeros(len(SCENE), HEIGHT, WIDTH)
+    called_parked = []
+    for frame, (labels, boxes, centers, _) in enumerate(truths):
+        frame_row, frame_col = torch.nonzero(foreground[frame], as_tuple=True)
+        owner = torch.cdist(xyz[frame, frame_row, frame_col, :2].double(), boxes[:, :2]).argmin(dim=1)
+        travelled = (centers[:, -1] - centers[:, 0]).norm(dim=-1)
+        # moving objects say so except the pedestrian of frame 0 (0.4 m per step), which the logit calls parked
+        logit = torch.where(travelled > 0, 6.0, -6.0)
+        if frame == 0:
+            logit[1] = -6.0
+        moving_logit[frame, frame_row, frame_col] = logit[owner].float()
+        called_parked.append(logit < 0)
+    gated_head = HeadOutput(head.logits, head.log_dims, head.displacement, head.rotation, head.log_scale, moving_logit)
+    plain = detect_objects(head, xyz, valid, score_threshold=0.5)
+    scored = detect_objects(gated_head, xyz, valid, score_threshold=0.5)
+    gated = detect_objects(gated_head, xyz, valid, score_threshold=0.5, motion_gate=0.5)
+    seen_held = []
+    for frame, (labels, boxes, _, _) in enumerate(truths):
+        assert "moving" not in plain[frame]
+        match = bev_iou(gated[frame]["boxes"].double(), boxes).argmax(dim=1)
+        held = called_parked[frame][match]
+        seen_held.append(held)
+        expected = torch.sigmoid(torch.where(held, -6.0, 6.0))
+        torch.testing.assert_close(gated[frame]["moving"], expected.float())
+        for key in ("boxes", "scores", "labels", "scale", "dims"):
+            torch.testing.assert_close(gated[frame][key], plain[frame][key])
+        # the gate off: trajectories as regressed; on: the parked ones repeat their t = 0 centre and yaw
+        torch.testing.assert_close(scored[frame]["trajectory"], plain[frame]["trajectory"])
+        trajectory, yaw = gated[frame]["trajectory"], gated[frame]["yaw"]
+        torch.testing.assert_close(trajectory[~held], plain[frame]["trajectory"][~held])
+        torch.testing.assert_close(trajectory[held], trajectory[held, :1].expand(-1, STEPS, -1))
+        torch.testing.assert_close(yaw[held], yaw[held, :1].expand(-1, STEPS))
+        torch.testing.assert_close(yaw[held, 0], plain[frame]["yaw"][held, 0])
+    assert [int(h.sum()) for h in seen_held] == [2, 0]  # the parked car and the pedestrian of frame 0
+    empty = detect_objects(gated_head, xyz, torch.zeros_like(valid), motion_gate=0.5)
+    assert empty[0]["moving"].shape == (0,)
+    with pytest.raises(DetectionInputError, match=r"motion_gate > 0 needs a head with a moving logit"):
+        detect_objects(head, xyz, valid, motion_gate=0.5)
+    with pytest.raises(DetectionInputError, match=r"motion_gate must lie in \[0, 1\]"):
+        detect_objects(gated_head, xyz, valid, motion_gate=1.5)

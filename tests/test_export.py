@@ -45,17 +45,24 @@ def test_export_matches_eager_at_any_batch_size(trained_checkpoint, tmp_path, ca
         np.testing.assert_allclose(value, getattr(expected, name).numpy(), rtol=0, atol=1e-4)
 
 
-def test_a_fusion_without_precomputed_elevation_limits_exports():
-    """The warp called without limits (as a plugin may) computes them as tensors: no data-dependent float()."""
+@pytest.mark.parametrize("motion_state", [False, True])
+def test_a_fusion_without_precomputed_elevation_limits_exports(motion_state):
+    """The warp called without limits (as a plugin may) computes them as tensors: no data-dependent float(). A
+    head with a moving logit exports it as a sixth output."""
     sensor = SensorSpec("tiny8", tuple(np.linspace(5.0, -20.0, 8)), 64, max_range=40.0)
     network = build_network({"name": "gated", "channels": 16}, {"channels": 16, "num_stages": 2, "blocks_per_stage": 1},
-                            {"name": "vehicle"}, in_channels=3, num_sweeps=3, num_time_steps=2, sensor=sensor).eval()
+                            {"name": "vehicle", "motion_state": motion_state}, in_channels=3, num_sweeps=3,
+                            num_time_steps=2, sensor=sensor).eval()
     wrapper = TensorNetwork(network, ("range", "intensity", "valid")).eval()
+    assert wrapper.output_names == OUTPUT_NAMES + (("moving_logit",) if motion_state else ())
     program = export_program(wrapper, example_inputs((3, 3, 8, 64), 2))
     inputs = example_inputs((3, 3, 8, 64), 3, seed=1)
     with torch.no_grad():
         got = tuple(t.numpy() for t in program.module()(*inputs))
+    assert len(got) == len(wrapper.output_names) and got[-1].shape == ((3, 8, 64) if motion_state else (3, 2, 2, 8, 64))
     assert max_difference(got, eager_runner(wrapper)(inputs)) <= 1e-5
+    with pytest.raises(AssertionError, match="gives 5 outputs, eager PyTorch 6"):
+        max_difference(got[:5], got[:5] + (got[0],))
 
 
 def test_bad_export_arguments_are_one_line_errors(trained_checkpoint, tmp_path):

@@ -13,7 +13,16 @@ from lfplatform.curriculum import NoCurriculum, UncertaintyCurriculum
 from lfplatform.data.batch import Batch
 from lfplatform.geometry.trajectories import decode_trajectories, encode_trajectories
 from lfplatform.geometry.boxes import rotation_2d
-from lfplatform.losses import LaserFlowLoss, LossInputError, focal_loss, heading_vector_loss, laplace_kl, trajectory_loss
+from lfplatform.losses import (
+    LaserFlowLoss,
+    LossInputError,
+    focal_loss,
+    heading_vector_loss,
+    laplace_kl,
+    motion_state_loss,
+    moving_targets,
+    trajectory_loss,
+)
 from lfplatform.model.outputs import HeadOutput
 
 
@@ -632,3 +641,86 @@ def test_laserflow_loss_adds_the_weighted_heading_term():
     for bad in (-1.0, float("nan"), float("inf")):
         with pytest.raises(LossInputError, match="model.loss.heading_weight must be a finite weight >= 0"):
             LaserFlowLoss(heading_weight=bad)
+
+
+# --------------------------------------------------------------------------------------------- motion state
+
+
+MOTION_TRACKS = [
+    [
+        _object_track(10.0, 3.0, 0.4, 0.0, 0.0),  # parked
+        _object_track(-6.0, 8.0, 2.5, 0.4, 0.0),  # 0.8 m in the horizon
+        _object_track(12.0, -4.0, 2.0, 1.0, 0.1),  # 2 m
+    ]
+]
+
+
+def _with_moving_logit(out: HeadOutput, logit: torch.Tensor) -> HeadOutput:
+    return HeadOutput(out.logits, out.log_dims, out.displacement, out.rotation, out.log_scale,
+                      moving_logit=logit.clone().requires_grad_())
+
+
+def test_moving_targets_use_the_largest_valid_distance_and_need_the_last_step():
+    boxes = torch.stack([t for t in MOTION_TRACKS[0]])  # (3, T+1, 5)
+    valid = torch.ones(3, NUM_STEPS, dtype=torch.bool)
+    moving, known = moving_targets(boxes, valid, 1.0)
+    assert moving.tolist() == [False, False, True] and known.all()
+    assert moving_targets(boxes, valid, 0.5)[0].tolist() == [False, True, True]
+    # a car that drives 3 m away and comes back moved, even though it ends where it started
+    back = boxes[0].clone()
+    back[1, 0] += 3.0
+    assert moving_targets(back[None], valid[:1], 1.0)[0].item()
+    valid[2, -1] = False  # object 2's future is unseen: its 1 m at step 1 still moves it, but it is not known
+    moving, known = moving_targets(boxes, valid, 1.0)
+    assert moving.tolist() == [False, False, True] and known.tolist() == [True, True, False]
+
+
+def test_motion_state_loss_is_the_object_weighted_binary_cross_entropy():
+    pixels = [(0, 0, 1, 0), (0, 0, 2, 0), (0, 1, 5, 1), (0, 1, 6, 2)]
+    batch, out = _make_case(MOTION_TRACKS, pixels)
+    logit = torch.zeros(1, HEIGHT, WIDTH)
+    values = {(0, 1): 2.0, (0, 2): -1.0, (1, 5): 0.5, (1, 6): -3.0}
+    for (row, col), value in values.items():
+        logit[0, row, col] = value
+    logit[0, 0, 7] = 50.0  # background: no term
+    out = _with_moving_logit(out, logit)
+
+    def bce(x: float, moving: bool) -> float:
+        p = 1.0 / (1.0 + math.exp(-x))
+        return -math.log(p if moving else 1.0 - p)
+
+    # objects count once: object 0's two pixels weigh 1/2 each
+    expected = ((bce(2.0, False) + bce(-1.0, False)) / 2 + bce(0.5, False) + bce(-3.0, True)) / 3
+    assert motion_state_loss(out, batch, batch.cls).item() == pytest.approx(expected, rel=1e-5)
+    per_pixel = (bce(2.0, False) + bce(-1.0, False) + bce(0.5, False) + bce(-3.0, True)) / 4
+    assert motion_state_loss(out, batch, batch.cls, object_weight="pixel").item() == pytest.approx(per_pixel, rel=1e-5)
+    assert motion_state_loss(out, batch, batch.cls, threshold=0.5).item() == pytest.approx(
+        ((bce(2.0, False) + bce(-1.0, False)) / 2 + bce(0.5, True) + bce(-3.0, True)) / 3, rel=1e-5)
+    gradient = torch.autograd.grad(motion_state_loss(out, batch, batch.cls), out.moving_logit)[0]
+    assert gradient[0, 1, 6] < 0 and gradient[0, 0, 1] > 0 and gradient[0, 0, 7] == 0
+    batch.box_valid[0, 0, -1] = False  # object 0's last box is unknown: only objects 1 and 2 count
+    assert motion_state_loss(out, batch, batch.cls).item() == pytest.approx(
+        (bce(0.5, False) + bce(-3.0, True)) / 2, rel=1e-5)
+    with pytest.raises(LossInputError, match="head.motion_state=true"):
+        motion_state_loss(_make_case(MOTION_TRACKS, pixels)[1], batch, batch.cls)
+
+
+def test_laserflow_loss_adds_the_weighted_motion_state_term_and_needs_the_logit():
+    pixels = [(0, 0, 1, 0), (0, 1, 5, 1), (0, 1, 6, 2)]
+    batch, out = _make_case(MOTION_TRACKS, pixels, scale=0.3)
+    curriculum = NoCurriculum(NUM_STEPS)
+    plain = LaserFlowLoss()(out, batch, batch.cls, curriculum)
+    assert "motion_state" not in plain
+    with_logit = _with_moving_logit(out, torch.full((1, HEIGHT, WIDTH), 0.7))
+    logged = LaserFlowLoss()(with_logit, batch, batch.cls, curriculum)  # weight 0: computed, not trained
+    assert logged["total"].item() == pytest.approx(plain["total"].item(), rel=1e-6)
+    assert logged["motion_state"].item() == pytest.approx(motion_state_loss(with_logit, batch, batch.cls).item())
+    weighted = LaserFlowLoss(motion_state_weight=0.5)(with_logit, batch, batch.cls, curriculum)
+    assert weighted["total"].item() == pytest.approx((plain["total"] + 0.5 * logged["motion_state"]).item(), rel=1e-6)
+    with pytest.raises(LossInputError, match="motion_state_weight > 0 needs a head with a moving logit; set head.motion_state=true"):
+        LaserFlowLoss(motion_state_weight=1.0)(out, batch, batch.cls, curriculum)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(LossInputError, match="model.loss.motion_state_weight must be a finite weight >= 0"):
+            LaserFlowLoss(motion_state_weight=bad)
+    with pytest.raises(LossInputError, match="model.loss.motion_state_threshold must be a finite number of metres > 0"):
+        LaserFlowLoss(motion_state_threshold=0.0)

@@ -81,7 +81,7 @@ def test_shapes_and_every_parameter_gets_a_finite_gradient(fusion_name, head_nam
     assert out.log_dims.shape == (B, 2, H, W)
     for name in ("displacement", "rotation", "log_scale"):
         assert getattr(out, name).shape == (B, STEPS, 2, H, W)
-    loss = sum((torch.randn_like(t) * t).sum() for t in vars(out).values())
+    loss = sum((torch.randn_like(t) * t).sum() for t in vars(out).values() if t is not None)
     loss.backward()
     for name, parameter in net.named_parameters():
         assert parameter.grad is not None, f"{name} got no gradient"
@@ -319,6 +319,32 @@ def test_head_separate_motion_branch_starts_as_the_shared_one_and_keeps_the_grad
     assert VehicleHead(16, 1, motion_branch="separate").motion_branch is None
     with pytest.raises(NetworkInputError, match="motion_branch must be one of shared, separate, got 'own'"):
         VehicleHead(16, STEPS, motion_branch="own")
+
+
+@pytest.mark.parametrize("motion_branch", ["shared", "separate"])
+def test_head_motion_state_adds_one_logit_and_leaves_the_other_outputs_alone(motion_branch):
+    features = torch.randn(2, 16, H, W, generator=torch.Generator().manual_seed(0))
+    plain = VehicleHead(16, STEPS, motion_branch=motion_branch).eval()
+    head = VehicleHead(16, STEPS, motion_branch=motion_branch, motion_state=True).eval()
+    # the logit is one more row of the layer that predicts the forecasts; the other rows load the plain head's weights
+    state = head.state_dict()
+    for name, value in plain.state_dict().items():
+        state[name] = torch.cat([value, state[name][value.shape[0]:]]) if value.shape != state[name].shape else value
+    head.load_state_dict(state)
+    out, reference = head(features), plain(features)
+    for name in ("logits", "log_dims", "displacement", "rotation", "log_scale"):
+        assert torch.equal(getattr(out, name), getattr(reference, name)), name
+    assert reference.moving_logit is None and out.moving_logit.shape == (2, H, W)
+    assert out.moving_logit.abs().max() < 0.5  # starts near p = 0.5, like the other small-weight outputs
+    forecast_layer = (head.regression_branch if motion_branch == "shared" else head.motion_branch)[-1]
+    head.zero_grad()
+    head(features).moving_logit.sum().backward()
+    assert forecast_layer.weight.grad[-1].abs().sum() > 0 and not forecast_layer.weight.grad[:-1].any()
+    assert not any(p.grad is not None and p.grad.any() for p in head.class_branch.parameters())
+    with pytest.raises(NetworkInputError, match="motion_state must be true or false, got 'yes'"):
+        VehicleHead(16, STEPS, motion_state="yes")
+    with pytest.raises(NetworkInputError, match="motion_state needs forecast steps"):
+        VehicleHead(16, 1, motion_state=True)
 
 
 def test_build_network_rejects_bad_configs_and_mismatched_batches(monkeypatch):

@@ -30,13 +30,13 @@ SMALL_PRESET = [
 ]
 
 
-def _build(curriculum: str, cache):
+def _build(curriculum: str, cache, *overrides: str):
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=configs_dir(), version_base="1.3"):
         cfg = compose(
             config_name="lfplatform",
             overrides=[f"curriculum={curriculum}", *SMALL_PRESET,
-                       f"data.source.cache_dir={cache}"],
+                       f"data.source.cache_dir={cache}", *overrides],
         )
     datamodule = commands.build_datamodule(cfg)
     return datamodule, commands.build_module(cfg, datamodule)
@@ -90,3 +90,36 @@ def test_nonfinite_loss_step_is_skipped_and_counted(dataset_cache):
     assert module.skipped_steps == 1
     batch.images[0, 0, 0, 0, 0] = 0.0
     assert torch.isfinite(module.training_step(batch, 0))
+
+
+@pytest.mark.slow
+def test_motion_state_term_trains_the_moving_logit_and_validation_scores_it(dataset_cache):
+    L.seed_everything(0)
+    datamodule, module = _build("uncertainty", dataset_cache, "head.motion_state=true",
+                                "model.loss.motion_state_weight=1.0", "diagnostics.grad_norm_every=10")
+    datamodule.setup("fit")
+    batches = [batch for _, batch in zip(range(2), datamodule.train_dataloader())]
+
+    def motion_state_loss() -> float:
+        module.train()
+        with torch.no_grad():
+            return sum(float(module._losses(b)[1]["motion_state"]) for b in batches) / len(batches)
+
+    before = motion_state_loss()
+    logged: dict[str, float] = {}
+
+    class _Record(L.Callback):
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            logged.update({k: float(v) for k, v in trainer.callback_metrics.items()})
+
+    trainer = L.Trainer(max_steps=30, limit_train_batches=2, limit_val_batches=0, logger=False,
+                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                        callbacks=[AlphaAnnealing(), _Record()], gradient_clip_val=10.0)
+    loader = DataLoader(batches, batch_size=None, collate_fn=lambda batch: batch)
+    trainer.fit(module, train_dataloaders=loader)
+    assert motion_state_loss() <= 0.7 * before, before
+    assert logged["train/grad_norm_shared_motion_state"] > 0 and "train/loss_motion_state" in logged
+    L.Trainer(logger=False, enable_progress_bar=False, enable_model_summary=False).validate(
+        module, dataloaders=loader, verbose=False)
+    auc = module.evaluation_results.metrics["pixels/moving_auc"]
+    assert 0.5 < auc <= 1.0, auc  # the two training samples, fitted

@@ -7,3 +7,4 @@ initial_offset: 0.0     # metres the t = 0 centre offset starts at along each po
 motion_scale: 1.0       # metres of each forecast step's displacement per unit of the network's output
 rotation_init: azimuth   # azimuth: boxes start along the ray | zero: headings start free (docs/results.md)
 motion_branch: shared   # shared: forecasts from the box's regression branch (the paper) | separate: their own branch
+motion_state: false     # true: one more output, the logit that the pixel's object moves (model.loss.motion_state_weight)

@@ -32,3 +32,6 @@ postprocess:
   # uncertainty (model.loss.uncertainty=true), else probability. docs/results.md, "Ranking by the uncertainty".
   score: auto
   localisation_tolerance: 0.2
+  # With head.motion_state=true: objects whose mean moving probability is below this keep their t = 0 box over
+  # the horizon (0: off, every object's forecast as regressed).
+  motion_gate: 0.0

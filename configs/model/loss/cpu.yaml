@@ -25,3 +25,5 @@ mean_gradient: equalised   # kl (the paper's) | equalised
 box_gradient: disentangled # joint (the paper's) | disentangled (docs/results.md, "The 450-step fit")
 heading_weight: 1.0      # L1 on the t = 0 rotation output (losses/heading.py); 0: off, as in the paper
 centre_gradient_weight: 1.0  # disentangled only: the centres' gradient times this (same loss value)
+motion_state_weight: 0.0     # BCE on the head's moving logit (losses/motion_state.py; needs head.motion_state=true)
+motion_state_threshold: 1.0  # metres from the t = 0 centre within the horizon that make an object moving

@@ -10,3 +10,5 @@ mean_gradient: kl          # the KL as it stands (the means' gradient is 1/b tim
 box_gradient: joint        # the corner loss as it stands
 heading_weight: 0.0      # no such term in the paper
 centre_gradient_weight: 1.0  # disentangled only: the centres' gradient times this (same loss value)
+motion_state_weight: 0.0     # no such term in the paper
+motion_state_threshold: 1.0  # metres from the t = 0 centre within the horizon that make an object moving

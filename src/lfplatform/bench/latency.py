@@ -31,7 +31,8 @@ def bf16_support(device: torch.device) -> str | None:
 
 
 def _max_abs_difference(a: Any, b: Any) -> float:
-    return max(float((getattr(a, f).float() - getattr(b, f).float()).abs().max()) for f in HEAD_FIELDS)
+    fields = HEAD_FIELDS + (("moving_logit",) if getattr(a, "moving_logit", None) is not None else ())
+    return max(float((getattr(a, f).float() - getattr(b, f).float()).abs().max()) for f in fields)
 
 
 @torch.no_grad()

@@ -17,6 +17,11 @@ across track: among equally confident clusters, those the network places tightly
 that ranking is most of the AP (on the CPU benchmark it doubled AP at 0.7, docs/results.md). It needs scales
 the loss has trained: a model trained without uncertainty keeps ``probability``.
 
+With a moving logit in the head (``head.motion_state``) every object also gets ``moving``, the mean over its
+points of sigmoid(moving logit); with ``motion_gate`` > 0 an object whose ``moving`` is below the gate keeps its
+t = 0 box for the whole horizon (trajectory and yaw held still, the scales as predicted): the regression's
+forecasts give parked cars some motion of their own (docs/results.md), and the classifier can veto it.
+
 The doubled-angle mean is only defined up to a half turn (points of one object may decode headings that
 differ by pi). The heading at t = 0 takes the half turn that agrees with the weighted vote of the points'
 full headings; later steps are unwrapped to be continuous with it. The mean probability (rather than the
@@ -54,7 +59,7 @@ def resolve_postprocess(postprocess: Mapping[str, Any], uncertainty: bool) -> di
 
 def _check_inputs(
     head: HeadOutput, xyz: torch.Tensor, valid: torch.Tensor, score_threshold: float, bandwidth: float,
-    nms_iou: float, max_objects: int, score: str, localisation_tolerance: float,
+    nms_iou: float, max_objects: int, score: str, localisation_tolerance: float, motion_gate: float,
 ) -> None:
     if head.logits.dim() != 4 or head.logits.shape[1] < 2:
         raise DetectionInputError(
@@ -88,6 +93,14 @@ def _check_inputs(
         raise DetectionInputError(f"score must be one of {', '.join(SCORES)}, got {score!r}")
     if not localisation_tolerance > 0:
         raise DetectionInputError(f"localisation_tolerance must be > 0 metres, got {localisation_tolerance}")
+    if not 0.0 <= motion_gate <= 1.0:
+        raise DetectionInputError(f"motion_gate must lie in [0, 1] (0: off), got {motion_gate}")
+    if motion_gate > 0 and head.moving_logit is None:
+        raise DetectionInputError("motion_gate > 0 needs a head with a moving logit (head.motion_state=true); set it to 0")
+    if head.moving_logit is not None and tuple(head.moving_logit.shape) != (batch, height, width):
+        raise DetectionInputError(
+            f"head.moving_logit must be {(batch, height, width)} to match the logits, got {tuple(head.moving_logit.shape)}"
+        )
 
 
 def _segment_sum(values: torch.Tensor, segment: torch.Tensor, count: int) -> torch.Tensor:
@@ -95,8 +108,8 @@ def _segment_sum(values: torch.Tensor, segment: torch.Tensor, count: int) -> tor
     return values.new_zeros((count, *values.shape[1:])).index_add_(0, segment, values)
 
 
-def _empty_frame(steps: int, dtype: torch.dtype, device: torch.device) -> dict[str, torch.Tensor]:
-    return {
+def _empty_frame(steps: int, dtype: torch.dtype, device: torch.device, moving: bool) -> dict[str, torch.Tensor]:
+    frame = {
         "boxes": torch.zeros(0, 5, dtype=dtype, device=device),
         "scores": torch.zeros(0, dtype=dtype, device=device),
         "labels": torch.zeros(0, dtype=torch.int64, device=device),
@@ -105,6 +118,9 @@ def _empty_frame(steps: int, dtype: torch.dtype, device: torch.device) -> dict[s
         "scale": torch.zeros(0, steps, 2, dtype=dtype, device=device),
         "dims": torch.zeros(0, 2, dtype=dtype, device=device),
     }
+    if moving:
+        frame["moving"] = torch.zeros(0, dtype=dtype, device=device)
+    return frame
 
 
 @torch.no_grad()
@@ -119,6 +135,7 @@ def detect_objects(
     max_objects: int = 200,
     score: str = "probability",
     localisation_tolerance: float = 0.2,
+    motion_gate: float = 0.0,
 ) -> list[dict[str, torch.Tensor]]:
     """Objects of every frame of the batch (inference only: runs without autograd).
 
@@ -133,13 +150,17 @@ def detect_objects(
         score: ``probability`` (mean class probability) or ``localised`` (times the probability that the t = 0
             corners lie within ``localisation_tolerance`` metres along and across track; see the module doc).
         localisation_tolerance: r of the ``localised`` score, metres (> 0).
+        motion_gate: objects whose ``moving`` probability is below this keep their t = 0 box at every step (0:
+            off); needs the head's moving logit.
 
     Returns:
         B dicts, each with N objects in descending score order: boxes (N, 5) (x, y, l, w, yaw) at t = 0,
         scores (N,), labels (N,) int64 in [1, C), trajectory (N, T+1, 2), yaw (N, T+1), scale (N, T+1, 2),
-        dims (N, 2).
+        dims (N, 2), and with the head's moving logit moving (N,), the probability that the object moves.
     """
-    _check_inputs(head, xyz, valid, score_threshold, bandwidth, nms_iou, max_objects, score, localisation_tolerance)
+    _check_inputs(head, xyz, valid, score_threshold, bandwidth, nms_iou, max_objects, score, localisation_tolerance,
+                  motion_gate)
+    has_moving = head.moving_logit is not None
     batch, num_classes = head.logits.shape[:2]
     steps = head.displacement.shape[1]
     dtype, device = head.log_dims.dtype, head.logits.device
@@ -149,7 +170,7 @@ def detect_objects(
     foreground = valid & (best_probability >= score_threshold)
     frame, row, col = torch.nonzero(foreground, as_tuple=True)
     if frame.numel() == 0:
-        return [_empty_frame(steps, dtype, device) for _ in range(batch)]
+        return [_empty_frame(steps, dtype, device, has_moving) for _ in range(batch)]
     point_probability = best_probability[frame, row, col].to(dtype)
     point_label = best_class[frame, row, col] + 1
 
@@ -194,6 +215,11 @@ def detect_objects(
     if score == "localised":
         within = 1.0 - torch.exp(-localisation_tolerance / scale[:, 0].clamp_min(1e-12))  # (K, 2) along, across
         score_value = score_value * within.prod(dim=1)
+    if has_moving:
+        moving = _segment_sum(torch.sigmoid(head.moving_logit[frame, row, col].to(dtype)), cluster, num_clusters) / members
+        held = (moving < motion_gate).view(-1, 1)
+        centers = torch.where(held.unsqueeze(-1), centers[:, :1].expand_as(centers), centers)
+        yaw = torch.where(held, yaw[:, :1].expand_as(yaw), yaw)
     cluster_frame = torch.zeros(num_clusters, dtype=torch.int64, device=device).scatter_(0, cluster, frame)
     cluster_label = torch.zeros(num_clusters, dtype=torch.int64, device=device).scatter_(0, cluster, point_label)
     boxes = torch.cat([centers[:, 0], dims, yaw[:, :1]], dim=1)
@@ -202,7 +228,7 @@ def detect_objects(
     for index in range(batch):
         in_frame = torch.nonzero(cluster_frame == index).squeeze(1)
         if in_frame.numel() == 0:
-            detections.append(_empty_frame(steps, dtype, device))
+            detections.append(_empty_frame(steps, dtype, device, has_moving))
             continue
         kept = in_frame[batched_rotated_nms(boxes[in_frame], score_value[in_frame], cluster_label[in_frame], nms_iou)]
         kept = kept[:max_objects]
@@ -215,6 +241,7 @@ def detect_objects(
                 "yaw": yaw[kept],
                 "scale": scale[kept],
                 "dims": dims[kept],
+                **({"moving": moving[kept]} if has_moving else {}),
             }
         )
     return detections

@@ -26,15 +26,16 @@ from lfplatform.export.exporters import (
     max_difference,
     write,
 )
-from lfplatform.export.wrapper import INPUT_NAMES, OUTPUT_NAMES, TensorNetwork
+from lfplatform.export.wrapper import INPUT_NAMES, TensorNetwork
 
 USAGE = """\
 usage: lfplatform export ckpt_path=CKPT format=onnx|torch_export out=FILE [options]
 
 Writes the checkpoint's network as a file for deployment: inputs images (B, S+1, C, H, W) float32,
 xyz (B, S+1, H, W, 3) float32, valid (B, S+1, H, W) bool, sweep_to_current (B, S+1, 4, 4) float32
-(P_0 P_s^-1, sweep 0 current); outputs logits, log_dims, displacement, rotation, log_scale (the head's
-HeadOutput fields); B is dynamic. The file is run and compared with eager PyTorch before the command ends.
+(P_0 P_s^-1, sweep 0 current); outputs logits, log_dims, displacement, rotation, log_scale, and moving_logit
+for a head trained with head.motion_state=true (the head's HeadOutput fields); B is dynamic. The file is run
+and compared with eager PyTorch before the command ends.
 
 options:
   out=FILE          default: the checkpoint's name with .onnx or .pt2
@@ -121,7 +122,7 @@ def main(args: list[str]) -> int:
             )
     shapes = ", ".join(f"{name} {tuple(t.shape[1:])}" for name, t in zip(INPUT_NAMES, example_inputs(shape, 1)))
     print(f"wrote {out.resolve()} ({fmt}, {out.stat().st_size / 1e6:.1f} MB): inputs (B, ...) {shapes}; "
-          f"outputs {', '.join(OUTPUT_NAMES)}; max difference to eager {difference:.2g} (tolerance {tolerance:g})")
+          f"outputs {', '.join(wrapper.output_names)}; max difference to eager {difference:.2g} (tolerance {tolerance:g})")
     if runs:
         inputs = example_inputs(shape, batch_size, seed=3)
         eager_ms, exported_ms = median_ms(eager, inputs, runs), median_ms(exported, inputs, runs)

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from lfplatform.errors import UserError
-from lfplatform.export.wrapper import INPUT_NAMES, OUTPUT_NAMES, TensorNetwork
+from lfplatform.export.wrapper import INPUT_NAMES, MOVING_OUTPUT, OUTPUT_NAMES, TensorNetwork
 
 FORMATS = {"onnx": ".onnx", "torch_export": ".pt2"}
 MAX_BATCH = 256
@@ -83,7 +83,7 @@ def write(wrapper: TensorNetwork, example: Inputs, fmt: str, out: Path, opset: i
     # The exporter prints its progress and a warning per torchvision operator it skips: only its errors matter.
     with contextlib.redirect_stdout(io.StringIO()), _quiet("torch.onnx"), _exporter_noise_filtered():
         program = torch.onnx.export(
-            wrapper, example, input_names=list(INPUT_NAMES), output_names=list(OUTPUT_NAMES),
+            wrapper, example, input_names=list(INPUT_NAMES), output_names=list(wrapper.output_names),
             dynamic_shapes=_dynamic_batch(), opset_version=opset, dynamo=True,
         )
     program.save(str(out))
@@ -110,7 +110,8 @@ def _require(module: str):
 
 def load_runner(fmt: str, path: Path, threads: int = 0) -> Runner:
     """A function running the exported file on inputs (tensors on the CPU) and returning numpy outputs in
-    :data:`OUTPUT_NAMES` order: onnxruntime for ``onnx``, ``torch.export.load`` for ``torch_export``.
+    the wrapper's ``output_names`` order (:data:`OUTPUT_NAMES`, then ``moving_logit`` when the head has it):
+    onnxruntime for ``onnx``, ``torch.export.load`` for ``torch_export``.
     ``threads`` > 0 sets onnxruntime's intra-op threads (0: its default)."""
     if fmt == "torch_export":
         module = torch.export.load(str(path)).module()
@@ -127,7 +128,7 @@ def load_runner(fmt: str, path: Path, threads: int = 0) -> Runner:
     session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
     def run_session(inputs: Inputs) -> tuple[np.ndarray, ...]:
-        return tuple(session.run(list(OUTPUT_NAMES), {n: t.numpy() for n, t in zip(INPUT_NAMES, inputs)}))
+        return tuple(session.run(None, {n: t.numpy() for n, t in zip(INPUT_NAMES, inputs)}))
 
     return run_session
 
@@ -144,7 +145,9 @@ def eager_runner(wrapper: TensorNetwork) -> Runner:
 
 def max_difference(a: tuple[np.ndarray, ...], b: tuple[np.ndarray, ...]) -> float:
     """The largest absolute difference between two output tuples of the same shapes."""
-    for name, x, y in zip(OUTPUT_NAMES, a, b):
+    if len(a) != len(b):
+        raise AssertionError(f"the exported file gives {len(a)} outputs, eager PyTorch {len(b)}")
+    for name, x, y in zip((*OUTPUT_NAMES, MOVING_OUTPUT), a, b):
         if x.shape != y.shape:
             raise AssertionError(f"{name}: exported shape {x.shape} differs from eager {y.shape}")
     return max(float(np.abs(x.astype(np.float64) - y).max()) for x, y in zip(a, b))

@@ -3,6 +3,7 @@
     images (B, S+1, C, H, W) float32, xyz (B, S+1, H, W, 3) float32, valid (B, S+1, H, W) bool,
     sweep_to_current (B, S+1, 4, 4) float32 (the paper's P_0 P_s^-1, sweep 0 the current one)
     -> logits (B, K, H, W), log_dims (B, 2, H, W), displacement, rotation, log_scale (B, T+1, 2, H, W)
+       [, moving_logit (B, H, W) for a head with ``head.motion_state``]
 
 The same tensors as a :class:`~lfplatform.data.batch.Batch` of the training code (built for raw sweeps by
 :func:`lfplatform.inference.batch_from_sweeps`), and the fields of :class:`~lfplatform.model.outputs.HeadOutput`
@@ -21,6 +22,7 @@ from lfplatform.model.network import LaserFlowNet
 
 INPUT_NAMES = ("images", "xyz", "valid", "sweep_to_current")
 OUTPUT_NAMES = ("logits", "log_dims", "displacement", "rotation", "log_scale")
+MOVING_OUTPUT = "moving_logit"
 
 
 class TensorNetwork(nn.Module):
@@ -30,6 +32,8 @@ class TensorNetwork(nn.Module):
         super().__init__()
         self.network = network
         self.channel_names = tuple(channel_names)
+        moving = getattr(network.head, "motion_state", False)
+        self.output_names: tuple[str, ...] = OUTPUT_NAMES + ((MOVING_OUTPUT,) if moving else ())
 
     def forward(self, images: torch.Tensor, xyz: torch.Tensor, valid: torch.Tensor,
                 sweep_to_current: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -43,4 +47,4 @@ class TensorNetwork(nn.Module):
             channel_names=self.channel_names,
         )
         out = self.network(batch)
-        return tuple(getattr(out, name) for name in OUTPUT_NAMES)
+        return tuple(getattr(out, name) for name in self.output_names)

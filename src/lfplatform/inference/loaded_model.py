@@ -106,7 +106,8 @@ class LoadedModel:
         """Objects of one frame from its head outputs and its current sweep: boxes (N, 5) x, y, l, w, yaw at
         t = 0, scores (N,), labels (N,), class_names (N names), trajectory (N, T+1, 2) centres, yaw (N, T+1),
         scale (N, T+1, 2) Laplace scales along and across track (metres), dims (N, 2), times (T+1,) seconds
-        after the current sweep; tensors on the CPU, in the current sweep's sensor frame."""
+        after the current sweep, and for a head with ``motion_state`` moving (N,), each object's probability that
+        it moves; tensors on the CPU, in the current sweep's sensor frame."""
         device = out.logits.device
         detection = detect_objects(out, sweep.xyz.unsqueeze(0).to(device), sweep.valid.unsqueeze(0).to(device),
                                    **self.postprocess)[0]

@@ -21,7 +21,7 @@ import torch
 from lfplatform.data.batch import Batch
 from lfplatform.geometry.projection import spherical_coordinates
 from lfplatform.geometry.trajectories import wrap_half_turn
-from lfplatform.losses.trajectory import object_pixel_weights
+from lfplatform.losses.trajectory import foreground_pixels, object_pixel_weights
 from lfplatform.model.outputs import HeadOutput
 
 
@@ -46,9 +46,7 @@ def heading_vector_loss(
         to the rotation output, without any.
     """
     num_objects = batch.boxes.shape[1]
-    foreground = (cls_target > 0) & (batch.obj_index >= 0) & batch.valid[:, 0]
-    b_idx, row, col = torch.nonzero(foreground, as_tuple=True)
-    obj = batch.obj_index[b_idx, row, col]
+    b_idx, row, col, obj = foreground_pixels(batch, cls_target)
     rotation = out.at_pixels(b_idx, row, col)["rotation"][:, 0].float()  # (P, 2)
     _, azimuth, _ = spherical_coordinates(batch.xyz[b_idx, 0, row, col].float())
     relative = wrap_half_turn(batch.boxes[b_idx, obj, 0, 4].float() - azimuth)

@@ -12,6 +12,7 @@ from lfplatform.losses.focal import NORMALIZERS, focal_loss
 from lfplatform.losses.heading import heading_vector_loss
 from lfplatform.errors import UserError, finite_real
 from lfplatform.losses.laplace import LossInputError
+from lfplatform.losses.motion_state import motion_state_loss
 from lfplatform.losses.trajectory import BOX_GRADIENTS, MEAN_GRADIENTS, OBJECT_WEIGHTS, trajectory_loss
 from lfplatform.model.outputs import HeadOutput
 
@@ -58,6 +59,8 @@ class LaserFlowLoss(nn.Module):
         box_gradient: str = "joint",
         heading_weight: float = 0.0,
         centre_gradient_weight: float = 1.0,
+        motion_state_weight: float = 0.0,
+        motion_state_threshold: float = 1.0,
     ) -> None:
         super().__init__()
         if not finite_real(lambda_reg) >= 0:
@@ -90,6 +93,14 @@ class LaserFlowLoss(nn.Module):
                 "choose disentangled"
             )
         self.centre_gradient_weight = float(centre_gradient_weight)
+        if not finite_real(motion_state_weight) >= 0:
+            raise LossConfigError(f"model.loss.motion_state_weight must be a finite weight >= 0, got {motion_state_weight!r}")
+        if not finite_real(motion_state_threshold) > 0:
+            raise LossConfigError(
+                f"model.loss.motion_state_threshold must be a finite number of metres > 0, got {motion_state_threshold!r}"
+            )
+        self.motion_state_weight = float(motion_state_weight)
+        self.motion_state_threshold = float(motion_state_threshold)
         self.cls_normalizer = cls_normalizer
         self.mean_gradient, self.box_gradient = mean_gradient, box_gradient
         self.object_weight, self.object_weight_cap = object_weight, int(object_weight_cap)
@@ -128,12 +139,24 @@ class LaserFlowLoss(nn.Module):
         total = cls + self.lambda_reg * reg
         if self.heading_weight > 0:
             total = total + self.heading_weight * heading
-        return {"total": total, "cls": cls, "reg": reg, "heading": heading, "reg_t": reg_t}
+        losses = {"total": total, "cls": cls, "reg": reg, "heading": heading, "reg_t": reg_t}
+        if out.moving_logit is not None:
+            losses["motion_state"] = motion_state_loss(
+                out, batch, cls_target, self.motion_state_threshold, self.object_weight, self.object_weight_cap
+            )
+            if self.motion_state_weight > 0:
+                losses["total"] = total + self.motion_state_weight * losses["motion_state"]
+        elif self.motion_state_weight > 0:
+            raise LossConfigError(
+                "model.loss.motion_state_weight > 0 needs a head with a moving logit; set head.motion_state=true"
+            )
+        return losses
 
     def extra_repr(self) -> str:
         return (
             f"lambda_reg={self.lambda_reg}, gamma={self.gamma}, uncertainty={self.uncertainty}, "
             f"cls_normalizer={self.cls_normalizer}, object_weight={self.object_weight}, cap={self.object_weight_cap}, "
             f"mean_gradient={self.mean_gradient}, box_gradient={self.box_gradient}, heading_weight={self.heading_weight}, "
-            f"centre_gradient_weight={self.centre_gradient_weight}"
+            f"centre_gradient_weight={self.centre_gradient_weight}, motion_state_weight={self.motion_state_weight}, "
+            f"motion_state_threshold={self.motion_state_threshold}"
         )

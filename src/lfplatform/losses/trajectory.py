@@ -92,6 +92,13 @@ def _check_inputs(out: HeadOutput, batch: Batch, cls_target: torch.Tensor, gt_sc
     return num_steps
 
 
+def foreground_pixels(batch: Batch, cls_target: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The current sweep's valid pixels with a head class > 0 and an object index: (b, row, col, obj), each (P,)."""
+    foreground = (cls_target > 0) & (batch.obj_index >= 0) & batch.valid[:, 0]
+    b_idx, row, col = torch.nonzero(foreground, as_tuple=True)
+    return b_idx, row, col, batch.obj_index[b_idx, row, col]
+
+
 def object_pixel_weights(flat_object: torch.Tensor, num_slots: int, object_weight: str, cap: int,
                          dtype: torch.dtype = torch.float32) -> torch.Tensor:
     """(P,) regression weight of each foreground pixel: 1 / n ("object"), 1 / max(n, cap) ("capped") or 1
@@ -170,9 +177,7 @@ def trajectory_loss(
     if uncertainty and gt_scale is None:
         raise LossInputError("trajectory_loss: uncertainty=True needs gt_scale (T+1,); pass curriculum.gt_scale()")
     num_objects = batch.boxes.shape[1]
-    foreground = (cls_target > 0) & (batch.obj_index >= 0) & batch.valid[:, 0]
-    b_idx, row, col = torch.nonzero(foreground, as_tuple=True)
-    obj = batch.obj_index[b_idx, row, col]
+    b_idx, row, col, obj = foreground_pixels(batch, cls_target)
     if obj.numel() and int(obj.max()) >= num_objects:
         raise LossInputError(
             f"trajectory_loss: obj_index reaches {int(obj.max())} but batch.boxes holds {num_objects} objects"

@@ -54,6 +54,10 @@ class PredictionHead(nn.Module):
             (the paper's): the regression branch, one hidden layer for the box and its future. ``separate``: a
             third branch of the same shape, so that the motion's gradient reaches the box's outputs only
             through the backbone (docs/results.md, "The 600-step fit").
+        motion_state: one more output of the forecasts' branch (the regression branch, or the motion branch
+            with ``separate``), ``moving_logit``: the logit that the pixel's object moves within the horizon,
+            trained by ``model.loss.motion_state_weight`` (:mod:`lfplatform.losses.motion_state`; not in the
+            paper). It starts near probability 0.5, like the other small-weight outputs.
 
     forward: features (B, F, H, W) -> HeadOutput with C = len(classes).
     """
@@ -72,6 +76,7 @@ class PredictionHead(nn.Module):
         initial_offset: float = 0.0,
         motion_scale: float = 1.0,
         motion_branch: str = "shared",
+        motion_state: bool = False,
     ) -> None:
         super().__init__()
         name = type(self).__name__
@@ -106,16 +111,22 @@ class PredictionHead(nn.Module):
             raise NetworkInputError(
                 f"{name}: motion_branch must be one of {', '.join(MOTION_BRANCHES)}, got {motion_branch!r}"
             )
-        box_steps = num_time_steps if motion_branch == "shared" else 1
+        if not isinstance(motion_state, bool):
+            raise NetworkInputError(f"{name}: motion_state must be true or false, got {motion_state!r}")
+        if motion_state and num_time_steps < 2:
+            raise NetworkInputError(f"{name}: motion_state needs forecast steps (num_time_steps >= 2)")
+        self.motion_state = motion_state
+        separate = motion_branch == "separate" and num_time_steps > 1
+        box_steps = 1 if separate else num_time_steps
         self.regression_branch = nn.Sequential(
             ConvBNReLU(in_channels, hidden_channels),
-            nn.Conv2d(hidden_channels, 2 + _PER_STEP_OUTPUTS * box_steps, 1),
+            nn.Conv2d(hidden_channels, 2 + _PER_STEP_OUTPUTS * box_steps + int(motion_state and not separate), 1),
         )
         self.motion_branch = None
-        if motion_branch == "separate" and num_time_steps > 1:
+        if separate:
             self.motion_branch = nn.Sequential(
                 ConvBNReLU(in_channels, hidden_channels),
-                nn.Conv2d(hidden_channels, _PER_STEP_OUTPUTS * (num_time_steps - 1), 1),
+                nn.Conv2d(hidden_channels, _PER_STEP_OUTPUTS * (num_time_steps - 1) + int(motion_state), 1),
             )
         self._initialise(prior_probability, initial_dims, initial_scale, rotation_init, float(initial_offset))
 
@@ -124,10 +135,13 @@ class PredictionHead(nn.Module):
         initial_offset: float,
     ) -> None:
         classifier, regressor = self.class_branch[-1], self.regression_branch[-1]
-        # the layers with per-step rows (displacement, rotation, log-scale): their first row and its step t
-        step_layers = [(regressor, 2, 0)]
-        if self.motion_branch is not None:
-            step_layers.append((self.motion_branch[-1], 0, 1))
+        # the layers with per-step rows (displacement, rotation, log-scale): those rows and the first one's step t
+        state_row = int(self.motion_state)
+        if self.motion_branch is None:
+            step_layers = [(regressor, slice(2, regressor.out_channels - state_row), 0)]
+        else:
+            motion = self.motion_branch[-1]
+            step_layers = [(regressor, slice(2, None), 0), (motion, slice(0, motion.out_channels - state_row), 1)]
         for layer in (classifier, *(layer for layer, _, _ in step_layers)):
             nn.init.normal_(layer.weight, std=0.01)
             nn.init.zeros_(layer.bias)
@@ -136,14 +150,14 @@ class PredictionHead(nn.Module):
         with torch.no_grad():
             classifier.bias[1:] = math.log(prior_probability / (1.0 - num_foreground * prior_probability))
             regressor.bias[:2] = torch.log(torch.tensor(initial_dims))
-            for layer, first_row, first_step in step_layers:
-                steps = layer.bias[first_row:].view(3, -1, 2)
+            for layer, rows, first_step in step_layers:
+                steps = layer.bias[rows].view(3, -1, 2)
                 # the motion rows start as small in metres whatever the scale: only their learning rate changes
-                motion_rows = layer.weight[first_row:].view(3, steps.shape[1], 2, -1)[0, max(0, 1 - first_step):]
+                motion_rows = layer.weight[rows].view(3, steps.shape[1], 2, -1)[0, max(0, 1 - first_step):]
                 motion_rows /= self.motion_scale
                 steps[1, :, 0] = 1.0  # (cos 2 omega, sin 2 omega) = (1, 0): no rotation w.r.t. the azimuth / last step
                 steps[2] = math.log(initial_scale)
-            t0 = regressor.bias[2:].view(3, -1, 2)[:, 0]
+            t0 = regressor.bias[step_layers[0][1]].view(3, -1, 2)[:, 0]
             t0[0, 0] = initial_offset
             if rotation_init == "zero":
                 t0[1, 0] = 0.0
@@ -152,10 +166,12 @@ class PredictionHead(nn.Module):
         b, _, h, w = features.shape
         steps = self.num_time_steps
         regression = self.regression_branch(features)
+        forecast = regression if self.motion_branch is None else self.motion_branch(features)
+        moving_logit = forecast[:, -1] if self.motion_state else None
         if self.motion_branch is None:
-            per_step = regression[:, 2:].reshape(b, 3, steps, 2, h, w)
+            per_step = regression[:, 2 : 2 + _PER_STEP_OUTPUTS * steps].reshape(b, 3, steps, 2, h, w)
         else:
-            forecast = self.motion_branch(features).reshape(b, 3, steps - 1, 2, h, w)
+            forecast = forecast[:, : _PER_STEP_OUTPUTS * (steps - 1)].reshape(b, 3, steps - 1, 2, h, w)
             per_step = torch.cat([regression[:, 2:].reshape(b, 3, 1, 2, h, w), forecast], dim=2)
         displacement = per_step[:, 0]
         if self.motion_scale != 1.0:
@@ -166,6 +182,7 @@ class PredictionHead(nn.Module):
             displacement=displacement,
             rotation=per_step[:, 1],
             log_scale=per_step[:, 2],
+            moving_logit=moving_logit,
         )
 
 

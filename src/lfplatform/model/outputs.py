@@ -17,6 +17,8 @@ class HeadOutput:
         displacement: (B, T+1, 2, H, W) (d^x_t, d^y_t) in the pixel's azimuth frame.
         rotation: (B, T+1, 2, H, W) (cos 2 omega_t, sin 2 omega_t), unnormalised.
         log_scale: (B, T+1, 2, H, W) (s^x_t, s^y_t) = log b_t along- and cross-track.
+        moving_logit: (B, H, W) logit that the pixel's object moves within the horizon (``head.motion_state``),
+            else None.
     """
 
     logits: torch.Tensor
@@ -24,6 +26,7 @@ class HeadOutput:
     displacement: torch.Tensor
     rotation: torch.Tensor
     log_scale: torch.Tensor
+    moving_logit: torch.Tensor | None = None
 
     def at_pixels(self, b: torch.Tensor, row: torch.Tensor, col: torch.Tensor) -> dict[str, torch.Tensor]:
         """Gather the regression outputs at P pixels (indices (P,) each) as per-point tensors:

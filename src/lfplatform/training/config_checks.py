@@ -80,7 +80,7 @@ def check_postprocess(postprocess: Mapping[str, Any]) -> None:
         )
     ranges = {"score_threshold": (0.0, 1.0, False, False), "nms_iou": (0.0, 1.0, False, False),
               "bandwidth": (0.0, None, True, False), "max_objects": (1, None, False, True),
-              "localisation_tolerance": (0.0, None, True, False)}
+              "localisation_tolerance": (0.0, None, True, False), "motion_gate": (0.0, 1.0, False, False)}
     for key, (low, high, low_open, integer) in ranges.items():
         if key in postprocess:
             _number(f"model.postprocess.{key}", postprocess[key], low, high, low_open=low_open, integer=integer)
@@ -113,7 +113,21 @@ def check_run_config(cfg: Mapping[str, Any]) -> None:
     check_seed(cfg.get("seed", 0))
     model = cfg.get("model") or {}
     check_optimization(model.get("optimizer") or {}, model.get("scheduler") or {})
-    check_postprocess(model.get("postprocess") or {})
+    postprocess = model.get("postprocess") or {}
+    check_postprocess(postprocess)
+    if (cfg.get("head") or {}).get("motion_state", False) is not True:  # a bad value is the head's to report
+
+        def positive(value: Any) -> bool:
+            return isinstance(value, numbers.Real) and not isinstance(value, bool) and value > 0
+
+        if positive(postprocess.get("motion_gate", 0.0)):
+            raise ConfigCheckError(
+                "model.postprocess.motion_gate > 0 needs the head's moving logit; set head.motion_state=true or the gate to 0"
+            )
+        if positive((model.get("loss") or {}).get("motion_state_weight", 0.0)):
+            raise ConfigCheckError(
+                "model.loss.motion_state_weight > 0 needs a head with a moving logit; set head.motion_state=true"
+            )
     data = cfg.get("data") or {}
     steps, interval = data.get("future_steps", 6), data.get("future_interval", 0.5)
     valid = all(isinstance(v, numbers.Real) and not isinstance(v, bool) for v in (steps, interval))

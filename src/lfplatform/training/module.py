@@ -15,7 +15,7 @@ from typing import Any
 import lightning as L
 import torch
 from torch import nn
-from torchmetrics.classification import BinaryPrecision, BinaryRecall
+from torchmetrics.classification import BinaryAUROC, BinaryPrecision, BinaryRecall
 
 from lfplatform.data.batch import Batch
 from lfplatform.data.structures import CLASS_NAMES
@@ -23,6 +23,7 @@ from lfplatform.decode.postprocess import detect_objects, resolve_postprocess
 from lfplatform.decode.zero_motion import apply_forecast, check_forecast
 from lfplatform.errors import UserError
 from lfplatform.losses import LaserFlowLoss
+from lfplatform.losses.motion_state import moving_targets
 from lfplatform.metrics import (
     BEVAveragePrecision, CentreOffsetSlope, ForecastL2AtRecall, RegionOfInterest, TrajectoryCalibration,
     pixel_centre_offsets,
@@ -160,6 +161,8 @@ class LaserFlowModule(L.LightningModule):
         self.pixel_precision = BinaryPrecision()
         self.pixel_recall = BinaryRecall()
         self.centre_offset_slope = CentreOffsetSlope()
+        # how well the head's moving logit (head.motion_state) tells moving from parked objects, per pixel
+        self.moving_auroc = BinaryAUROC(thresholds=200) if getattr(self.network.head, "motion_state", False) else None
 
     def frame_targets(self, batch: Batch) -> list[dict[str, torch.Tensor]]:
         """Ground truth per frame in head class indices: boxes (M, 5) at t=0, labels (M,), trajectory
@@ -203,6 +206,8 @@ class LaserFlowModule(L.LightningModule):
         self.log(f"{stage}/loss_cls", losses["cls"], **kwargs)
         self.log(f"{stage}/loss_reg", losses["reg"], **kwargs)
         self.log(f"{stage}/loss_heading", losses["heading"], **kwargs)
+        if "motion_state" in losses:
+            self.log(f"{stage}/loss_motion_state", losses["motion_state"], **kwargs)
         for t, value in enumerate(losses["reg_t"]):
             self.log(f"{stage}/loss_reg_t{t}", value, **kwargs)
 
@@ -223,14 +228,16 @@ class LaserFlowModule(L.LightningModule):
         return total
 
     def _log_shared_gradient_norms(self, losses: dict[str, torch.Tensor]) -> None:
-        """L2 norm of the gradient that each loss term (L_cls, lambda L_reg and, when it is on, the heading term,
-        as weighted in the total) sends to the shared layers (fusion and backbone): which term drives the
-        features. One extra backward pass per term through the shared layers, every
+        """L2 norm of the gradient that each loss term (L_cls, lambda L_reg and, when they are on, the heading and
+        motion-state terms, as weighted in the total) sends to the shared layers (fusion and backbone): which term
+        drives the features. One extra backward pass per term through the shared layers, every
         ``diagnostics.grad_norm_every`` steps."""
         shared = [p for module in (self.network.fusion, self.network.backbone) for p in module.parameters() if p.requires_grad]
         terms = {"cls": losses["cls"], "reg": self.loss.lambda_reg * losses["reg"]}
         if self.loss.heading_weight > 0:
             terms["heading"] = self.loss.heading_weight * losses["heading"]
+        if self.loss.motion_state_weight > 0:
+            terms["motion_state"] = self.loss.motion_state_weight * losses["motion_state"]
         for name, term in terms.items():
             grads = torch.autograd.grad(term, shared, retain_graph=True, allow_unused=True)
             norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads if g is not None]))
@@ -274,6 +281,20 @@ class LaserFlowModule(L.LightningModule):
         self.pixel_recall.update(foreground_probability[valid], target[valid].long())
         _, true, predicted = pixel_centre_offsets(out, batch, pixel_label, self.levels[self.headline_level])
         self.centre_offset_slope.update(true, predicted)
+        if self.moving_auroc is not None:
+            self._update_moving_auroc(out, batch, target & (batch.obj_index >= 0) & valid)
+
+    def _update_moving_auroc(self, out, batch: Batch, foreground: torch.Tensor) -> None:
+        """The moving logit's ROC over the pixels of the headline level's objects whose motion is known (a box at
+        t = 0 and at the last step), moving as ``model.loss.motion_state_threshold`` defines it."""
+        b, row, col = torch.nonzero(foreground, as_tuple=True)
+        obj = batch.obj_index[b, row, col]
+        moving, known = moving_targets(batch.boxes[b, obj].float(), batch.box_valid[b, obj],
+                                       getattr(self.loss, "motion_state_threshold", 1.0))
+        min_points = self.levels[self.headline_level]
+        if min_points is not None and batch.box_points is not None:
+            known = known & (batch.box_points[b, obj] >= min_points)
+        self.moving_auroc.update(torch.sigmoid(out.moving_logit[b, row, col][known].float()), moving[known].long())
 
     def detect(self, out, batch: Batch) -> list[dict[str, torch.Tensor]]:
         """Objects per frame (see lfplatform.decode.postprocess.detect_objects), with frame ids; with
@@ -311,6 +332,9 @@ class LaserFlowModule(L.LightningModule):
         results["pixels/recall"] = float(self.pixel_recall.compute())
         for axis, slope in self.centre_offset_slope.compute().items():
             results[f"pixels/centre_offset_slope_{axis}"] = float(slope)
+        if self.moving_auroc is not None:
+            results["pixels/moving_auc"] = float(self.moving_auroc.compute())
+            self.moving_auroc.reset()
         if self._forward_samples:
             results["runtime/forward_ms_per_sample"] = 1000.0 * self._forward_seconds / self._forward_samples
         results["model/parameters"] = float(sum(p.numel() for p in self.network.parameters()))
