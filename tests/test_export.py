@@ -11,7 +11,7 @@ import lfplatform
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.export import OUTPUT_NAMES, ExportError, TensorNetwork, export_program, load_runner
 from lfplatform.export.command import main as export_main
-from lfplatform.export.exporters import eager_runner, example_inputs, max_difference
+from lfplatform.export.exporters import eager_runner, example_inputs, max_difference, write
 from lfplatform.inference import batch_from_sweeps
 from lfplatform.model.network import build_network
 
@@ -75,3 +75,18 @@ def test_bad_export_arguments_are_one_line_errors(trained_checkpoint, tmp_path):
         export_main([f"ckpt_path={path}", "format=onnx", "device=cuda"])
     with pytest.raises(ExportError, match="needs a checkpoint"):
         export_main(["format=onnx"])
+
+
+@pytest.mark.parametrize("fmt,suffix", [("onnx", ".onnx"), ("torch_export", ".pt2")])
+def test_a_fusion_with_range_change_exports_at_any_batch_size(tmp_path, fmt, suffix):
+    sensor = SensorSpec("tiny8", tuple(np.linspace(5.0, -20.0, 8)), 64, max_range=40.0)
+    torch.manual_seed(0)
+    network = build_network({"name": "proposed", "channels": 8, "range_change": True},
+                            {"channels": 16, "num_stages": 2, "blocks_per_stage": 1}, {"name": "vehicle"},
+                            in_channels=3, num_sweeps=3, num_time_steps=2, sensor=sensor).eval()
+    wrapper = TensorNetwork(network, ("range", "intensity", "valid")).eval()
+    path = write(wrapper, example_inputs((3, 3, 8, 64), 2), fmt, tmp_path / f"model{suffix}")
+    run = load_runner(fmt, path)
+    for size in (1, 3):
+        inputs = example_inputs((3, 3, 8, 64), size, seed=size)
+        assert max_difference(run(inputs), eager_runner(wrapper)(inputs)) <= 1e-4

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -137,6 +138,47 @@ def test_proposed_output_is_current_features_then_warped_features_and_masks():
         assert torch.equal(fused[:, start + 6], mask[:, s])
         assert (fused[:, start : start + 6] * (1 - mask[:, s : s + 1]) == 0).all()
     assert 0.5 < mask.mean() < 1.0
+
+
+@pytest.mark.parametrize("fusion_cls", [ProposedFusion, LateFusion])
+def test_range_change_is_the_moved_previous_range_minus_the_current_range(fusion_cls):
+    torch.manual_seed(0)
+    batch = make_batch()
+    fusion = fusion_cls(3, SWEEPS, SENSOR, channels=6, range_change=True).eval()
+    with torch.no_grad():
+        fused = fusion(batch)
+    assert fusion.out_channels == 6 + (SWEEPS - 1) * 8 == fused.shape[1]
+    prev_xyz, prev_valid, prev_poses = batch.previous_geometry()
+    moved = np.einsum("nij,nhwj->nhwi", prev_poses[:, :3, :3].numpy(), prev_xyz.numpy()) + prev_poses[:, None, None, :3, 3].numpy()
+    moved_range = torch.from_numpy(np.linalg.norm(moved, axis=-1)).float().unsqueeze(1)
+    warped_range, mask = warp_to_current_frame(moved_range, prev_xyz, prev_valid, prev_poses, SENSOR.elevations(), W)
+    current_range = batch.images[:, 0, 0]
+    for s in range(SWEEPS - 1):
+        start = 6 + s * 8
+        landed = mask.reshape(B, SWEEPS - 1, H, W)[:, s]
+        both = (landed > 0) & (current_range > 0)
+        expected = torch.where(both, warped_range.reshape(B, SWEEPS - 1, H, W)[:, s] - current_range, 0.0)
+        assert torch.equal(fused[:, start + 6], landed)
+        assert torch.allclose(fused[:, start + 7], expected.clamp(-5.0, 5.0), atol=1e-4)
+        assert both.float().mean() > 0.4 and (expected.abs() < 5.0).any() and (expected.abs() > 5.0).any()
+
+
+def test_range_change_moves_with_the_current_range_and_needs_a_previous_sweep():
+    batch = make_batch()
+    fusion = ProposedFusion(3, SWEEPS, SENSOR, channels=6, range_change=True).eval()
+    farther = dataclasses.replace(batch, images=batch.images.clone())
+    farther.images[:, 0, 0] += 0.5 * batch.valid[:, 0]  # every current surface 0.5 m farther away
+    with torch.no_grad():
+        change, moved_change = fusion(batch)[:, 6 + 7], fusion(farther)[:, 6 + 7]
+    unclipped = (change != 0) & (change.abs() < 4.0)
+    assert unclipped.sum() > 20
+    assert torch.allclose(moved_change[unclipped], change[unclipped] - 0.5, atol=1e-4)
+    with pytest.raises(NetworkInputError, match="range_change reads the range from input channel 0, but the batch's"):
+        fusion(dataclasses.replace(batch, channel_names=("intensity", "range", "valid")))
+    with pytest.raises(NetworkInputError, match="range_change .* needs num_sweeps >= 2, got 1"):
+        ProposedFusion(3, 1, SENSOR, range_change=True)
+    with pytest.raises(NetworkInputError, match="range_change must be true or false, got 'yes'"):
+        LateFusion(3, SWEEPS, SENSOR, range_change="yes")
 
 
 def test_ego_motion_features_reference_numbers():

@@ -40,16 +40,16 @@ def builder():
     return SampleBuilder(SENSOR, num_sweeps=NUM_SWEEPS, future_steps=2, map_channels=True)
 
 
-def _fusion_options(fusion: str) -> dict:
+def _fusion_options(fusion: str, **overrides) -> dict:
     """The shipped config of a registered fusion, with 8 channels where it has a channel option."""
-    options = group_config("fusion", fusion)
+    options = {**group_config("fusion", fusion), **overrides}
     return {**options, "channels": 8} if "channels" in options else options
 
 
-def _network(fusion: str, builder: SampleBuilder):
+def _network(fusion: str, builder: SampleBuilder, **fusion_overrides):
     torch.manual_seed(0)
     net = build_network(
-        _fusion_options(fusion), {"channels": 8, "num_stages": 2, "blocks_per_stage": 1}, {"name": "vehicle"},
+        _fusion_options(fusion, **fusion_overrides), {"channels": 8, "num_stages": 2, "blocks_per_stage": 1}, {"name": "vehicle"},
         in_channels=builder.in_channels, num_sweeps=NUM_SWEEPS, num_time_steps=builder.time_steps, sensor=SENSOR,
     )
     # non-trivial running statistics, so that eval-mode BatchNorm is not the identity
@@ -68,9 +68,11 @@ def _max_difference(a, b) -> float:
     )
 
 
-@pytest.mark.parametrize("fusion", FUSION.names())
-def test_streaming_equals_full_recompute_over_a_moving_sequence(fusion, scene, builder):
-    net = _network(fusion, builder)
+@pytest.mark.parametrize(
+    ("fusion", "overrides"), [(name, {}) for name in FUSION.names()] + [("proposed", {"range_change": True})]
+)
+def test_streaming_equals_full_recompute_over_a_moving_sequence(fusion, overrides, scene, builder):
+    net = _network(fusion, builder, **overrides)
     predictor = StreamingPredictor(net, SENSOR, NUM_SWEEPS, builder.channel_names)
     assert predictor.mode == ("cached" if net.fusion.supports_streaming else "recompute")
     if fusion in ("proposed", "late", "early"):

@@ -175,21 +175,14 @@ class SweepFusion(Fusion):
 
         Returns:
             (B, F + S (F + 1), H, W): current features, then per previous sweep s = 1..S its warped features and
-            its warp mask. With NHWC (channels-last) maps the concatenation works on the NHWC view, so that no
-            reshape silently turns a map back into NCHW (a copy, then another one in the next convolution).
+            its warp mask (:func:`concatenate_sweeps`).
         """
-        b, channels, h, w = current.shape
+        b, _, _, w = current.shape
         num_previous = previous.shape[0] // b
         if num_previous == 0:
             return current
         warped, mask = self.warp_previous(previous, xyz, valid, sweep_to_current, w)
-        if not is_channels_last(previous):
-            per_sweep = torch.cat([warped, mask], dim=1).reshape(b, num_previous * (channels + 1), h, w)
-            return torch.cat([current, per_sweep], dim=1)
-        # NHWC: (B S, H, W, F + 1) -> (B, H, W, S (F + 1)), channels ordered sweep by sweep as above
-        per_sweep = torch.cat([warped.permute(0, 2, 3, 1), mask.permute(0, 2, 3, 1)], dim=-1)
-        per_sweep = per_sweep.unflatten(0, (b, num_previous)).permute(0, 2, 3, 1, 4).reshape(b, h, w, -1)
-        return torch.cat([current.permute(0, 2, 3, 1), per_sweep], dim=-1).permute(0, 3, 1, 2)
+        return concatenate_sweeps(current, [warped, mask], is_channels_last(previous))
 
     def forward(self, batch: Batch) -> torch.Tensor:
         """batch (images (B, S+1, C, H, W), ...) -> (B, out_channels, H, W): encode every sweep (one batched
@@ -203,6 +196,22 @@ class SweepFusion(Fusion):
         xyz, valid, sweep_to_current = batch.previous_geometry()
         previous = self.transform_previous(previous, xyz, valid, sweep_to_current)
         return self.warp_and_concatenate(current, previous, xyz, valid, sweep_to_current)
+
+
+def concatenate_sweeps(current: torch.Tensor, per_sweep: list[torch.Tensor], channels_last: bool) -> torch.Tensor:
+    """current (B, F, H, W) and S previous sweeps' maps per_sweep[i] (B S, K_i, H, W), sample by sample, ->
+    (B, F + S sum(K_i), H, W): current, then per previous sweep its maps in list order. With ``channels_last``
+    (the network's maps are NHWC) the concatenation works on the NHWC view, so that no reshape silently turns a
+    map back into NCHW (a copy, then another one in the next convolution)."""
+    b, _, h, w = current.shape
+    num_previous = per_sweep[0].shape[0] // b
+    if not channels_last:
+        stacked = torch.cat(per_sweep, dim=1)
+        return torch.cat([current, stacked.reshape(b, num_previous * stacked.shape[1], h, w)], dim=1)
+    # NHWC: (B S, H, W, K) -> (B, H, W, S K), channels ordered sweep by sweep as above
+    stacked = torch.cat([m.permute(0, 2, 3, 1) for m in per_sweep], dim=-1)
+    stacked = stacked.unflatten(0, (b, num_previous)).permute(0, 2, 3, 1, 4).reshape(b, h, w, -1)
+    return torch.cat([current.permute(0, 2, 3, 1), stacked], dim=-1).permute(0, 3, 1, 2)
 
 
 def _split_current(features: torch.Tensor, b: int, s1: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -8,7 +8,12 @@ Pipeline for a sample of S+1 sweeps (sweep 0 current):
    concatenated with its ego-motion features delta = R_theta^T [Delta^x_s, Delta^y_s] (batched over B*S);
 3. ``warp_and_concatenate``: the previous sweeps' maps are warped into the current image frame
    (:func:`warp_to_current_frame`); output = concat(current features, then per previous sweep s = 1..S: warped
-   features, warp mask).
+   features, warp mask[, range change]).
+
+``range_change=true`` (not in the paper; default false) adds, per previous sweep, the ego-motion-compensated
+range of its point that lands on each current pixel minus the current range there (metres, clipped to
++-``RANGE_CHANGE_CLIP``, 0 where either is missing): a signed, explicit cue of how each surface moved, which
+the paper leaves for the backbone to infer from the warped features.
 
 The transformer runs on the previous sweeps only: the paper says "the extracted features from the previous
 sweeps are concatenated with the corresponding ego-motion features and passed into another CNN" and that the
@@ -20,14 +25,17 @@ from __future__ import annotations
 
 import torch
 
+from lfplatform.data.batch import Batch
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.geometry.projection import column_to_azimuth
 from lfplatform.model.blocks import NetworkInputError, require_positive_int, residual_stack
-from lfplatform.model.fusion.base import SweepFusion
+from lfplatform.model.fusion.base import SweepFusion, concatenate_sweeps
 from lfplatform.model.runtime import is_channels_last
+from lfplatform.model.warp import transform_points
 from lfplatform.registry import FUSION
 
 EGO_MOTION_FRAMES = ("local", "global")
+RANGE_CHANGE_CLIP = 5.0  # metres: a car at 12 m/s moves 4.8 m over 4 sweeps at 10 Hz; larger is an occlusion edge
 
 
 def ego_motion_features(
@@ -68,8 +76,10 @@ class SweepFeatureFusion(SweepFusion):
         feature_layers: residual blocks of the feature CNN.
         transformer_layers: residual blocks of the transformer CNN; 0 means no transformer.
         ego_motion_frame: ``local`` or ``global`` ego-motion features (transformer only).
+        range_change: add the per-sweep range change (see the module docstring); the encoding then carries the
+            sweep's own range image (input channel 0, ``range``) as its last channel.
 
-    out_channels = channels + S * (channels + 1).
+    out_channels = channels + S * (channels + 1), or channels + S * (channels + 2) with ``range_change``.
     """
 
     def __init__(
@@ -82,6 +92,7 @@ class SweepFeatureFusion(SweepFusion):
         feature_layers: int,
         transformer_layers: int,
         ego_motion_frame: str,
+        range_change: bool = False,
     ) -> None:
         super().__init__(in_channels, num_sweeps, sensor)
         name = type(self).__name__
@@ -93,7 +104,15 @@ class SweepFeatureFusion(SweepFusion):
             raise NetworkInputError(
                 f"{name}: ego_motion_frame must be one of {EGO_MOTION_FRAMES}, got {ego_motion_frame!r}"
             )
+        if not isinstance(range_change, bool):
+            raise NetworkInputError(f"{name}: range_change must be true or false, got {range_change!r}")
+        if range_change and num_sweeps < 2:
+            raise NetworkInputError(
+                f"{name}: range_change compares previous sweeps with the current one; it needs num_sweeps >= 2, "
+                f"got {num_sweeps}"
+            )
         self.ego_motion_frame = ego_motion_frame
+        self.range_change = range_change
         self.feature_net = residual_stack(in_channels, channels, feature_layers)
         has_previous = num_sweeps > 1
         self.transformer = (
@@ -101,26 +120,71 @@ class SweepFeatureFusion(SweepFusion):
             if transformer_layers > 0 and has_previous
             else None
         )
-        self.feature_channels = channels
-        self.out_channels = channels + (num_sweeps - 1) * (channels + 1)
+        self.feature_channels = channels + int(range_change)
+        self.out_channels = channels + (num_sweeps - 1) * (channels + 1 + int(range_change))
+
+    def check_batch(self, batch: Batch) -> None:
+        super().check_batch(batch)
+        names = tuple(batch.channel_names)
+        if self.range_change and names[:1] != ("range",):
+            raise NetworkInputError(
+                f"{type(self).__name__}: range_change reads the range from input channel 0, but the batch's channels "
+                f"are {names}; put 'range' first or set fusion.range_change=false"
+            )
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
-        """The shared feature CNN: (N, C, H, W) -> (N, channels, H, W)."""
+        """The shared feature CNN: (N, C, H, W) -> (N, feature_channels, H, W); with ``range_change`` the last
+        channel is the sweep's range image (input channel 0), which the warp compares against."""
         if is_channels_last(self.feature_net[0].conv1.weight):  # once here, not in each first convolution
             images = images.contiguous(memory_format=torch.channels_last)
-        return self.feature_net(images)
+        features = self.feature_net(images)
+        if self.range_change:
+            features = torch.cat([features, images[:, :1].to(features.dtype)], dim=1)
+        return features
 
     def transform_previous(
         self, previous: torch.Tensor, xyz: torch.Tensor, valid: torch.Tensor, sweep_to_current: torch.Tensor
     ) -> torch.Tensor:
         """The transformer CNN on previous[n] concatenated with its ego-motion features (identity without a
-        transformer): (N, channels, H, W) -> (N, channels, H, W)."""
+        transformer): (N, feature_channels, H, W) -> (N, channels, H, W). The range image that ``range_change``
+        adds to the encoding is dropped: the warp takes the moved ranges from the points themselves."""
+        if self.range_change:
+            previous = previous[:, : self.channels]
         if self.transformer is None:
             return previous
         ego = ego_motion_features(xyz, valid, sweep_to_current, self.ego_motion_frame).to(previous.dtype)
         if is_channels_last(previous):
             ego = ego.contiguous(memory_format=torch.channels_last)
         return self.transformer(torch.cat([previous, ego], dim=1))
+
+    def warp_and_concatenate(
+        self,
+        current: torch.Tensor,
+        previous: torch.Tensor,
+        xyz: torch.Tensor,
+        valid: torch.Tensor,
+        sweep_to_current: torch.Tensor,
+    ) -> torch.Tensor:
+        """:meth:`SweepFusion.warp_and_concatenate`; with ``range_change``, ``current`` is (B, channels + 1, H, W)
+        (its range image last) and each previous sweep adds its range change after its mask:
+        (B, channels + S (channels + 2), H, W)."""
+        if not self.range_change:
+            return super().warp_and_concatenate(current, previous, xyz, valid, sweep_to_current)
+        b, _, _, w = current.shape
+        current_features, current_range = current[:, : self.channels], current[:, self.channels :]
+        num_previous = previous.shape[0] // b
+        if num_previous == 0:
+            return current_features
+        with torch.no_grad():
+            moved_range = torch.linalg.vector_norm(transform_points(xyz.float(), sweep_to_current.float()), dim=-1)
+        carried = torch.cat([previous, moved_range.unsqueeze(1).to(previous.dtype)], dim=1)
+        warped, mask = self.warp_previous(carried, xyz, valid, sweep_to_current, w)
+        warped_features, warped_range = warped[:, : self.channels], warped[:, self.channels :]
+        current_range = current_range.repeat_interleave(num_previous, dim=0)  # (B S, 1, H, W)
+        both = (mask > 0) & (current_range > 0)
+        change = torch.where(both, warped_range - current_range, torch.zeros_like(warped_range))
+        change = change.clamp(-RANGE_CHANGE_CLIP, RANGE_CHANGE_CLIP)
+        return concatenate_sweeps(current_features, [warped_features, mask, change], is_channels_last(previous))
 
 
 @FUSION.register("proposed")
@@ -136,6 +200,7 @@ class ProposedFusion(SweepFeatureFusion):
         feature_layers: int = 2,
         transformer_layers: int = 2,
         ego_motion_frame: str = "local",
+        range_change: bool = False,
     ) -> None:
         require_positive_int(transformer_layers, "transformer_layers", type(self).__name__)
         super().__init__(
@@ -146,6 +211,7 @@ class ProposedFusion(SweepFeatureFusion):
             feature_layers=feature_layers,
             transformer_layers=transformer_layers,
             ego_motion_frame=ego_motion_frame,
+            range_change=range_change,
         )
 
 
@@ -160,6 +226,7 @@ class LateFusion(SweepFeatureFusion):
         sensor: SensorSpec,
         channels: int = 16,
         feature_layers: int = 2,
+        range_change: bool = False,
     ) -> None:
         super().__init__(
             in_channels,
@@ -169,4 +236,5 @@ class LateFusion(SweepFeatureFusion):
             feature_layers=feature_layers,
             transformer_layers=0,
             ego_motion_frame="local",
+            range_change=range_change,
         )
