@@ -149,7 +149,8 @@ def test_range_change_is_the_moved_previous_range_minus_the_current_range(fusion
         fused = fusion(batch)
     assert fusion.out_channels == 6 + (SWEEPS - 1) * 8 == fused.shape[1]
     prev_xyz, prev_valid, prev_poses = batch.previous_geometry()
-    moved = np.einsum("nij,nhwj->nhwi", prev_poses[:, :3, :3].numpy(), prev_xyz.numpy()) + prev_poses[:, None, None, :3, 3].numpy()
+    rotation, translation = prev_poses[:, :3, :3].numpy(), prev_poses[:, None, None, :3, 3].numpy()
+    moved = np.einsum("nij,nhwj->nhwi", rotation, prev_xyz.numpy()) + translation
     moved_range = torch.from_numpy(np.linalg.norm(moved, axis=-1)).float().unsqueeze(1)
     warped_range, mask = warp_to_current_frame(moved_range, prev_xyz, prev_valid, prev_poses, SENSOR.elevations(), W)
     current_range = batch.images[:, 0, 0]
@@ -161,6 +162,23 @@ def test_range_change_is_the_moved_previous_range_minus_the_current_range(fusion
         assert torch.equal(fused[:, start + 6], landed)
         assert torch.allclose(fused[:, start + 7], expected.clamp(-5.0, 5.0), atol=1e-4)
         assert both.float().mean() > 0.4 and (expected.abs() < 5.0).any() and (expected.abs() > 5.0).any()
+
+
+def test_early_fusion_range_change_is_the_rendered_range_minus_the_current_range():
+    batch = make_batch()
+    plain, with_change = EarlyFusion(3, SWEEPS, SENSOR), EarlyFusion(3, SWEEPS, SENSOR, range_change=True)
+    rendered, extended = plain.render_previous_sweeps(batch), with_change.render_previous_sweeps(batch)
+    assert extended.shape == (B, 4 * (SWEEPS - 1), H, W) and with_change(batch).shape == (B, 16, H, W)
+    current_range = batch.images[:, 0, 0]
+    for s in range(SWEEPS - 1):
+        torch.testing.assert_close(extended[:, 4 * s : 4 * s + 3], rendered[:, 3 * s : 3 * s + 3])
+        landed = rendered[:, 3 * s + 2] > 0
+        both = landed & (current_range > 0)
+        expected = torch.where(both, rendered[:, 3 * s] - current_range, 0.0).clamp(-5.0, 5.0)
+        torch.testing.assert_close(extended[:, 4 * s + 3], expected)
+        assert both.float().mean() > 0.4
+    with pytest.raises(NetworkInputError, match="EarlyFusion: range_change must be true or false, got 1"):
+        EarlyFusion(3, SWEEPS, SENSOR, range_change=1)
 
 
 def test_range_change_moves_with_the_current_range_and_needs_a_previous_sweep():

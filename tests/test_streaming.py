@@ -69,7 +69,7 @@ def _max_difference(a, b) -> float:
 
 
 @pytest.mark.parametrize(
-    ("fusion", "overrides"), [(name, {}) for name in FUSION.names()] + [("proposed", {"range_change": True})]
+    ("fusion", "overrides"), [(name, {}) for name in FUSION.names()] + [("proposed", {"range_change": False})]
 )
 def test_streaming_equals_full_recompute_over_a_moving_sequence(fusion, overrides, scene, builder):
     net = _network(fusion, builder, **overrides)

@@ -7,3 +7,5 @@ defaults:
   - override /trainer: gpu
 evaluation:
   roi: atg4d
+fusion:
+  range_change: false   # the paper's fusion (with a plugin fusion that has no such option, add ~fusion.range_change)

@@ -10,3 +10,5 @@ data:
 evaluation:
   roi: nuscenes
   forecast_recall: {vehicle: 0.6, pedestrian: 0.6, bicycle: 0.6}
+fusion:
+  range_change: false   # the paper's fusion (with a plugin fusion that has no such option, add ~fusion.range_change)

@@ -1,4 +1,4 @@
 name: late
 channels: 16
 feature_layers: 2
-range_change: false   # true: add each previous sweep's signed range change (not in the paper, docs/results.md)
+range_change: true    # each previous sweep's signed range change at the current pixels; false: the paper's fusion (docs/results.md)

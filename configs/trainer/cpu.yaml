@@ -1,6 +1,7 @@
 # Lightning Trainer arguments (passed through as keyword arguments). Sized so that bare `lfplatform fit`
 # (data generation included) finishes within 15 minutes on 2 CPU cores: with 600 steps it took 847 s alone
-# on a 2-core AMD EPYC (docs/results.md, "The 600-step fit").
+# on a 2-core AMD EPYC (docs/results.md, "The 600-step fit"), and 499 s on the faster one of 2026-12-25 with
+# the range change (docs/results.md, "The range change").
 accelerator: cpu
 devices: 1
 max_steps: 600

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lfplatform.bench.variants import BF16, LEVERS_OFF, RANGE_CHANGE, TRAIN_VARIANTS
+from lfplatform.bench.variants import BF16, LEVERS_OFF, NO_RANGE_CHANGE, TRAIN_VARIANTS
 from lfplatform.data.sensor import SENSOR_PRESETS, SensorSpec
 from lfplatform.errors import UserError
 
@@ -87,9 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="training variants besides current (this checkout as configured), from: levers_off (the speed "
              "levers off: %s), passive_omp (LFPLATFORM_OMP_PASSIVE=1: OpenMP threads sleep at barriers), "
              "one_thread (trainer.runtime.intra_op_threads=1), loader_nice (trainer.runtime.loader_nice=10), "
-             "compile (trainer.runtime.compile=true), bf16 (%s), range_change (%s: what the fusion's range-change "
+             "compile (trainer.runtime.compile=true), bf16 (%s), no_range_change (%s: what the fusion's range-change "
              "channels cost), baseline (the checkout given by --baseline) "
-             "(default: current,levers_off,baseline)" % (" ".join(LEVERS_OFF), " ".join(BF16), " ".join(RANGE_CHANGE)))
+             "(default: current,levers_off,baseline)"
+             % (" ".join(LEVERS_OFF), " ".join(BF16), " ".join(NO_RANGE_CHANGE)))
     add("--baseline", default=None,
         help="another checkout of lfplatform (e.g. `git worktree add /tmp/lf-old <commit>`) whose training "
              "throughput is measured in turn with this one's, each run in its own process")

@@ -9,8 +9,8 @@ from __future__ import annotations
 # The in-tree switch back to the code paths before the speed work (issue 14): NCHW convolutions.
 LEVERS_OFF = ("trainer.runtime.channels_last=false",)
 PASSIVE_OMP_ENV = {"LFPLATFORM_OMP_PASSIVE": "1"}  # OpenMP threads sleep at barriers (lfplatform/__init__.py)
-BF16 = ("trainer.precision=bf16-mixed",)
-RANGE_CHANGE = ("fusion.range_change=true",)  # not a speed lever: what the range-change channels cost a step  # Lightning's bf16 autocast (CPU: oneDNN's AVX512-BF16 / AMX kernels)
+BF16 = ("trainer.precision=bf16-mixed",)  # Lightning's bf16 autocast (CPU: oneDNN's AVX512-BF16 / AMX kernels)
+NO_RANGE_CHANGE = ("fusion.range_change=false",)  # not a speed lever: what the fusion's range-change channels cost
 # name -> (Hydra overrides, environment) of the variants run on this checkout
 TREE_VARIANTS: dict[str, tuple[tuple[str, ...], dict[str, str]]] = {
     "current": ((), {}),
@@ -20,7 +20,7 @@ TREE_VARIANTS: dict[str, tuple[tuple[str, ...], dict[str, str]]] = {
     "loader_nice": (("trainer.runtime.loader_nice=10",), {}),
     "compile": (("trainer.runtime.compile=true",), {}),
     "bf16": (BF16, {}),
-    "range_change": (RANGE_CHANGE, {}),
+    "no_range_change": (NO_RANGE_CHANGE, {}),
 }
 TRAIN_VARIANTS = (*TREE_VARIANTS, "baseline")
 VARIANT_LABELS = {
@@ -31,6 +31,6 @@ VARIANT_LABELS = {
     "loader_nice": "this checkout, trainer.runtime.loader_nice=10",
     "compile": "this checkout, trainer.runtime.compile=true",
     "bf16": "this checkout, %s" % " ".join(BF16),
-    "range_change": "this checkout, %s" % " ".join(RANGE_CHANGE),
+    "no_range_change": "this checkout, %s" % " ".join(NO_RANGE_CHANGE),
     "baseline": "baseline checkout",
 }

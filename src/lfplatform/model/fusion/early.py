@@ -6,7 +6,9 @@ x' = P_0 P_s^-1 x (nearest r' wins per pixel, see :func:`warp_to_current_frame`)
 - range: the sweep's range channel scaled by r' / r, i.e. the range seen from the current pose, in the
   same units as the range channel (exact for ranges in metres or any multiple of them);
 - intensity: the point's intensity channel;
-- valid: 1 where a point landed.
+- valid: 1 where a point landed;
+- with ``range_change=true`` (not in the paper), the rendered range minus the current range channel, clipped to
+  +-``RANGE_CHANGE_CLIP`` and 0 where either is missing: the same cue the sweep-feature fusions' option adds.
 
 These are concatenated after the current sweep's C channels and fed to one small CNN; there is no per-sweep
 feature extraction.
@@ -20,6 +22,7 @@ from lfplatform.data.batch import Batch
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.model.blocks import NetworkInputError, require_positive_int, residual_stack
 from lfplatform.model.fusion.base import Fusion
+from lfplatform.model.fusion.proposed import RANGE_CHANGE_CLIP
 from lfplatform.model.warp import transform_points, warp_to_current_frame
 from lfplatform.registry import FUSION
 
@@ -33,9 +36,11 @@ class EarlyFusion(Fusion):
     Args:
         channels: kernels of each convolution (16 in the paper) and out_channels.
         layers: residual blocks of the CNN.
+        range_change: render a fourth channel per previous sweep, its range change (see the module docstring).
 
-    Input channels of the CNN: C + 3 S. Needs every sweep's raw points at once, so it does not support
-    streaming (``supports_streaming`` is False): streaming inference recomputes it every frame.
+    Input channels of the CNN: C + 3 S, or C + 4 S with ``range_change``. Needs every sweep's raw points at once,
+    so it does not support streaming (``supports_streaming`` is False): streaming inference recomputes it every
+    frame.
     """
 
     def __init__(
@@ -45,16 +50,22 @@ class EarlyFusion(Fusion):
         sensor: SensorSpec,
         channels: int = 16,
         layers: int = 2,
+        range_change: bool = False,
     ) -> None:
         super().__init__(in_channels, num_sweeps, sensor)
         name = type(self).__name__
         self.channels = require_positive_int(channels, "channels", name)
         require_positive_int(layers, "layers", name)
-        self.network = residual_stack(in_channels + len(RENDERED_CHANNELS) * (num_sweeps - 1), channels, layers)
+        if not isinstance(range_change, bool):
+            raise NetworkInputError(f"{name}: range_change must be true or false, got {range_change!r}")
+        self.range_change = range_change
+        per_sweep = len(RENDERED_CHANNELS) + int(range_change)
+        self.network = residual_stack(in_channels + per_sweep * (num_sweeps - 1), channels, layers)
         self.out_channels = channels
 
     def render_previous_sweeps(self, batch: Batch) -> torch.Tensor:
-        """(B, 3 S, H, W): for s = 1..S the rendered range, intensity, valid of sweep s, in that order."""
+        """(B, 3 S, H, W): for s = 1..S the rendered range, intensity, valid of sweep s, in that order, then its
+        range change with ``range_change`` ((B, 4 S, H, W))."""
         self.check_batch(batch)
         names = tuple(batch.channel_names)
         if "range" not in names or "intensity" not in names:
@@ -75,7 +86,14 @@ class EarlyFusion(Fusion):
         warped, mask = warp_to_current_frame(
             point_channels, xyz, valid, poses, self.beam_elevations, w, self.elevation_limits
         )
-        return torch.cat([warped, mask], dim=1).reshape(b, num_previous * len(RENDERED_CHANNELS), h, w)
+        rendered = [warped, mask]
+        if self.range_change:
+            current_range = batch.images[:, 0, names.index("range")].repeat_interleave(num_previous, dim=0)
+            both = (mask[:, 0] > 0) & (current_range > 0)
+            change = torch.where(both, warped[:, 0] - current_range, torch.zeros_like(current_range))
+            rendered.append(change.clamp(-RANGE_CHANGE_CLIP, RANGE_CHANGE_CLIP).unsqueeze(1))
+        rendered = torch.cat(rendered, dim=1)
+        return rendered.reshape(b, num_previous * rendered.shape[1], h, w)
 
     def forward(self, batch: Batch) -> torch.Tensor:
         """batch -> (B, channels, H, W)."""

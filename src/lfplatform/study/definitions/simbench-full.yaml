@@ -8,6 +8,7 @@ seeds: [0, 1, 2]
 common:
   - data=simbench-full
   - model=paper
+  - fusion.range_change=false       # the paper's fusion: no range-change channels
   - trainer=gpu
   - trainer.max_steps=100000
   - trainer.val_check_interval=5000    # also the checkpoint interval, so a stopped run resumes

@@ -9,6 +9,7 @@ common:
   - data=simbench-v1
   - model=small
   - model.backbone.num_stages=3   # model=small as it was then (now 5 stages)
+  - fusion.range_change=false       # the paper's fusion, as then (the range change is the default since 2026-12-25)
   - model/loss=paper
   - trainer=cpu
   - trainer.max_steps=400

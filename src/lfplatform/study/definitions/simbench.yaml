@@ -27,6 +27,8 @@ common:
   # ~1,000 steps it needs would not fit the 8 hours (docs/results.md, "The study's budget and the new default")
   - model.backbone.num_stages=3
   - model.loss.heading_weight=0.0
+  # run before the fusions' range change became the default (2026-12-25): the recorded tables are without it
+  - fusion.range_change=false
   - trainer=cpu
   - trainer.max_steps=600
   - trainer.val_check_interval=600
