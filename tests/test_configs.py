@@ -43,6 +43,11 @@ def test_experiment_selects_paper_presets():
     assert cfg.model.backbone.channels == 64
     assert cfg.data.sensor == "hdl64e"
     assert cfg.trainer.accelerator == "gpu"
+    # the paper's fusion, whichever builtin fusion is chosen; the platform's default adds the range change
+    assert cfg.fusion.range_change is False
+    assert _compose(["experiment=paper_atg4d", "fusion=early"]).fusion.range_change is False
+    assert _compose([]).fusion.range_change is True
+    assert "range_change" not in _compose(["experiment=paper_nuscenes_like", "fusion=gated", "~fusion.range_change"]).fusion
 
 
 def test_slurm_launcher_follows_trainer_devices():
