@@ -164,6 +164,20 @@ def test_range_change_is_the_moved_previous_range_minus_the_current_range(fusion
         assert both.float().mean() > 0.4 and (expected.abs() < 5.0).any() and (expected.abs() > 5.0).any()
 
 
+def test_range_change_and_warp_keep_float32_geometry_under_bf16_autocast():
+    torch.manual_seed(0)
+    batch = make_batch()
+    fusion = ProposedFusion(3, SWEEPS, SENSOR, channels=6, range_change=True).eval()
+    with torch.no_grad():
+        exact = fusion(batch)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = fusion(batch)
+    for s in range(SWEEPS - 1):  # the same points land on the same pixels, with the same range change
+        mask, change = 6 + s * 8 + 6, 6 + s * 8 + 7
+        assert torch.equal(low[:, mask].float(), exact[:, mask])
+        assert torch.equal(low[:, change].float(), exact[:, change])
+
+
 def test_early_fusion_range_change_is_the_rendered_range_minus_the_current_range():
     batch = make_batch()
     plain, with_change = EarlyFusion(3, SWEEPS, SENSOR), EarlyFusion(3, SWEEPS, SENSOR, range_change=True)

@@ -102,7 +102,8 @@ def warp_to_current_frame(
     _check_shapes(features, xyz, valid, sweep_to_current, beam_elevations, width)
     n, c, h, w = features.shape
     num_pixels = n * h * w
-    with torch.no_grad():
+    # float32 geometry even under autocast, whose bf16 einsum would move points by decimetres at 50 m
+    with torch.no_grad(), torch.autocast(features.device.type, enabled=False):
         moved = transform_points(xyz.detach().float(), sweep_to_current.detach().float())
         ranges, azimuths, elevations = spherical_coordinates(moved)
         rows = elevation_to_row(elevations, beam_elevations.to(moved.device, torch.float32))

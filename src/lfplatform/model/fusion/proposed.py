@@ -138,8 +138,8 @@ class SweepFeatureFusion(SweepFusion):
         if is_channels_last(self.feature_net[0].conv1.weight):  # once here, not in each first convolution
             images = images.contiguous(memory_format=torch.channels_last)
         features = self.feature_net(images)
-        if self.range_change:
-            features = torch.cat([features, images[:, :1].to(features.dtype)], dim=1)
+        if self.range_change:  # no cast: under bf16 autocast the ranges keep float32's centimetres
+            features = torch.cat([features, images[:, :1]], dim=1)
         return features
 
     def transform_previous(
@@ -175,9 +175,9 @@ class SweepFeatureFusion(SweepFusion):
         num_previous = previous.shape[0] // b
         if num_previous == 0:
             return current_features
-        with torch.no_grad():
+        with torch.no_grad(), torch.autocast(xyz.device.type, enabled=False):  # float32, as in the warp
             moved_range = torch.linalg.vector_norm(transform_points(xyz.float(), sweep_to_current.float()), dim=-1)
-        carried = torch.cat([previous, moved_range.unsqueeze(1).to(previous.dtype)], dim=1)
+        carried = torch.cat([previous, moved_range.unsqueeze(1)], dim=1)  # promoted, as in encode
         warped, mask = self.warp_previous(carried, xyz, valid, sweep_to_current, w)
         warped_features, warped_range = warped[:, : self.channels], warped[:, self.channels :]
         current_range = current_range.repeat_interleave(num_previous, dim=0)  # (B S, 1, H, W)
