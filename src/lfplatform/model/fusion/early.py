@@ -8,7 +8,8 @@ x' = P_0 P_s^-1 x (nearest r' wins per pixel, see :func:`warp_to_current_frame`)
 - intensity: the point's intensity channel;
 - valid: 1 where a point landed;
 - with ``range_change=true`` (not in the paper), the rendered range minus the current range channel, clipped to
-  +-``RANGE_CHANGE_CLIP`` and 0 where either is missing: the same cue the sweep-feature fusions' option adds.
+  +-5 m and 0 where either is missing (:func:`~lfplatform.model.fusion.proposed.signed_range_change`): the same
+  cue the sweep-feature fusions' option adds.
 
 These are concatenated after the current sweep's C channels and fed to one small CNN; there is no per-sweep
 feature extraction.
@@ -22,7 +23,7 @@ from lfplatform.data.batch import Batch
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.model.blocks import NetworkInputError, require_positive_int, residual_stack
 from lfplatform.model.fusion.base import Fusion
-from lfplatform.model.fusion.proposed import RANGE_CHANGE_CLIP
+from lfplatform.model.fusion.proposed import signed_range_change
 from lfplatform.model.warp import transform_points, warp_to_current_frame
 from lfplatform.registry import FUSION
 
@@ -88,10 +89,9 @@ class EarlyFusion(Fusion):
         )
         rendered = [warped, mask]
         if self.range_change:
-            current_range = batch.images[:, 0, names.index("range")].repeat_interleave(num_previous, dim=0)
-            both = (mask[:, 0] > 0) & (current_range > 0)
-            change = torch.where(both, warped[:, 0] - current_range, torch.zeros_like(current_range))
-            rendered.append(change.clamp(-RANGE_CHANGE_CLIP, RANGE_CHANGE_CLIP).unsqueeze(1))
+            at = names.index("range")
+            current_range = batch.images[:, 0, at : at + 1].repeat_interleave(num_previous, dim=0)
+            rendered.append(signed_range_change(warped[:, :1], mask, current_range))
         rendered = torch.cat(rendered, dim=1)
         return rendered.reshape(b, num_previous * rendered.shape[1], h, w)
 

@@ -38,6 +38,15 @@ EGO_MOTION_FRAMES = ("local", "global")
 RANGE_CHANGE_CLIP = 5.0  # metres: a car at 12 m/s moves 4.8 m over 4 sweeps at 10 Hz; larger is an occlusion edge
 
 
+def signed_range_change(moved_range: torch.Tensor, landed: torch.Tensor, current_range: torch.Tensor) -> torch.Tensor:
+    """The range change of the module docstring: moved_range (N, 1, H, W), the previous point's r' on each current
+    pixel; landed (N, 1, H, W), where a previous point landed; current_range (N, 1, H, W), 0 where empty ->
+    (N, 1, H, W) metres, clipped to +-RANGE_CHANGE_CLIP, 0 where either point is missing."""
+    both = (landed > 0) & (current_range > 0)
+    change = torch.where(both, moved_range - current_range, torch.zeros_like(moved_range))
+    return change.clamp(-RANGE_CHANGE_CLIP, RANGE_CHANGE_CLIP)
+
+
 def ego_motion_features(
     xyz: torch.Tensor, valid: torch.Tensor, sweep_to_current: torch.Tensor, frame: str = "local"
 ) -> torch.Tensor:
@@ -180,10 +189,7 @@ class SweepFeatureFusion(SweepFusion):
         carried = torch.cat([previous, moved_range.unsqueeze(1)], dim=1)  # promoted, as in encode
         warped, mask = self.warp_previous(carried, xyz, valid, sweep_to_current, w)
         warped_features, warped_range = warped[:, : self.channels], warped[:, self.channels :]
-        current_range = current_range.repeat_interleave(num_previous, dim=0)  # (B S, 1, H, W)
-        both = (mask > 0) & (current_range > 0)
-        change = torch.where(both, warped_range - current_range, torch.zeros_like(warped_range))
-        change = change.clamp(-RANGE_CHANGE_CLIP, RANGE_CHANGE_CLIP)
+        change = signed_range_change(warped_range, mask, current_range.repeat_interleave(num_previous, dim=0))
         return concatenate_sweeps(current_features, [warped_features, mask, change], is_channels_last(previous))
 
 
