@@ -44,20 +44,25 @@ def _compose(overrides: list[str]):
 
 
 @pytest.mark.parametrize("name, data_seed, loss, mean_gradient", [
-    ("simbench", 2027, "foreground", "equalised"), ("simbench-v1", 2026, "valid", "kl"),
-    ("simbench-full", 2026, "valid", "kl")])
+    ("simbench", 2027, "foreground", "equalised"), ("simbench-2026-12-17", 2027, "foreground", "equalised"),
+    ("simbench-v1", 2026, "valid", "kl"), ("simbench-full", 2026, "valid", "kl")])
 def test_shipped_study_rows_compose_into_the_paper_ablations(name, data_seed, loss, mean_gradient):
     study = load_study(name)
     assert {row.label for row in study.rows.values() if row.trained} == PAPER_ROWS
-    assert len(study.seeds) >= (3 if name == "simbench" else 2)
+    assert len(study.seeds) >= (2 if name == "simbench-v1" else 3)
     configs = {key: _compose([*study.common, *row.overrides]) for key, row in study.rows.items()}
     proposed = configs["proposed"]
     assert proposed.data.source.name == "simulator" and proposed.data.source.seed == data_seed
     # the current study trains with the CPU recipe, the first one and the paper-size one with the paper's loss
     assert proposed.model.loss.cls_normalizer == loss
     assert proposed.model.loss.mean_gradient == mean_gradient
-    if name != "simbench-full":  # both CPU studies keep the network and loss their documented tables were run with
+    if name == "simbench":  # the current study runs the default recipe of `lfplatform fit`
+        default = _compose(["data=simbench", "model=small"])
+        assert proposed.model == default.model and proposed.fusion == default.fusion
+        assert proposed.fusion.range_change is True and proposed.model.backbone.num_stages == 5
+    elif name != "simbench-full":  # the recorded CPU studies keep the recipe their documented tables were run with
         assert proposed.model.backbone.num_stages == 3 and proposed.model.loss.heading_weight == 0.0
+        assert proposed.fusion.range_change is False
     assert (proposed.fusion.name, proposed.curriculum.name, proposed.head.name) == ("proposed", "uncertainty", "vehicle")
     assert proposed.fusion.ego_motion_frame == "local" and proposed.model.loss.uncertainty is True
     assert configs["early_fusion"].fusion.name == "early"
@@ -69,7 +74,7 @@ def test_shipped_study_rows_compose_into_the_paper_ablations(name, data_seed, lo
     assert configs["multiclass"].head.name == "multiclass"
     assert study.rows["zero_motion"].evaluate == "proposed"
     assert configs["zero_motion"].evaluation.forecast == "zero_motion"
-    if name == "simbench":  # the paper's ranking on the proposed checkpoint, beside No Uncertainty
+    if name in ("simbench", "simbench-2026-12-17"):  # the paper's ranking on the proposed checkpoint, beside No Uncertainty
         assert study.rows["proposed_probability"].evaluate == "proposed"
         assert configs["proposed_probability"].model.postprocess.score == "probability"
         assert configs["no_uncertainty"].model.postprocess.score == "auto"  # = probability without scales
@@ -126,7 +131,7 @@ def test_bad_study_files_name_the_problem(tmp_path, text, message):
 
 
 def test_unknown_study_lists_the_shipped_ones():
-    with pytest.raises(StudyDefinitionError, match="available: simbench, simbench-full, simbench-v1"):
+    with pytest.raises(StudyDefinitionError, match="available: simbench, simbench-2026-12-17, simbench-full, simbench-v1"):
         load_study("nope")
 
 

@@ -1,18 +1,15 @@
 # The paper's ablations (Tables III and IV), its multi-class table (Table V) and calibration figure on the CPU
-# benchmark data=simbench (version 2), with the CPU recipe (model/loss=cpu, mean_gradient=equalised): 8 trained
-# models x 3 seeds.
-# Per-row budget: 600 steps of batch 4, read off the proposed model's validation curve with the shipped recipe
-# (docs/results.md, "The 1,500-step recipe": the disentangled box gradient, seed 42): the moving-vehicle L2 at 3 s
-# is 0.94 / 0.77 / 0.73 x the zero-motion reference at steps 300 / 600 / 900, and AP at 0.7 IoU 3.9 / 19.3 /
-# 23.8 %: by 600 the forecasts have separated from zero motion; at 450 they had not (this study's first rows,
-# run at 450 steps and set aside: 0.92 x on validation, 0.94 x on test, 2 m of the true 16.6 m predicted, so the
-# forecasting orderings would have compared rows that all hold boxes nearly still). The curve has not plateaued
-# at 600 (AP rises to step 2400 and levels off near 50 % by 3,000: "2,000 and 3,000 steps"), so the rows are
-# compared well before convergence; a longer budget needs a faster machine (data=simbench-full is the GPU study).
-# Cost, measured 2026-12-16 on this 2-core CPU (70 steps, data cached): one run on both cores 0.62 steps/s, two
-# one-thread runs side by side 0.34 + 0.35 steps/s; with a validation and the test split about 20 minutes per
-# run, 24 runs in about 8 hours. The whole study as run (2026-12-16..17, 30 runs): 720 min of training and
-# 78 min of testing, about 6.6 hours with --jobs 2.
+# benchmark data=simbench (version 2), with the default recipe of `lfplatform fit` (model=small: 5 backbone stages,
+# the CPU loss with its heading term, the fusions' range change): 8 trained models x 3 seeds.
+# Per-row budget: 600 steps of batch 4, read off the proposed model's validation curve with this recipe
+# (docs/results.md, "The third study's budget", seed 0, 2026-12-25): the moving-vehicle L2 at 3 s is 0.73 / 0.66 x
+# the zero-motion reference at steps 300 / 600 (7.7 of the true 15.4 m predicted), so at 600 the rows' forecasts
+# have separated from holding boxes still; the paper's fusion at 600 steps was still at 0.91 x, which is why the
+# previous study (simbench-2026-12-17) ran an older recipe. AP at 0.7 IoU is 21 % at step 600, far from this
+# recipe's plateau (57 % by 2,500 steps without the range change): the rows are compared well before convergence;
+# a longer budget needs a faster machine (data=simbench-full is the GPU study).
+# Cost on the 2-core AMD EPYC of 2026-12-25: two one-thread runs side by side train 0.45-0.47 steps/s each, 22-23
+# minutes per 600 steps with a validation.
 #   lfplatform ablate --background --jobs 2   (resumable: rerun the same command to continue)
 name: simbench
 seeds: [0, 1, 2]
@@ -21,14 +18,6 @@ seeds: [0, 1, 2]
 common:
   - data=simbench
   - model=small
-  # the recipe the study was run with (2026-12-16..17), before model=small took 5 backbone stages and the CPU loss
-  # the heading term: the study's tables in docs/results.md are reproduced with these two. Kept on purpose: at 600
-  # steps the new default's moving-vehicle forecasts are still at 0.91 x zero motion (validation, seed 0), and the
-  # ~1,000 steps it needs would not fit the 8 hours (docs/results.md, "The study's budget and the new default")
-  - model.backbone.num_stages=3
-  - model.loss.heading_weight=0.0
-  # run before the fusions' range change became the default (2026-12-25): the recorded tables are without it
-  - fusion.range_change=false
   - trainer=cpu
   - trainer.max_steps=600
   - trainer.val_check_interval=600

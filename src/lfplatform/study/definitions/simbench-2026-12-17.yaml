@@ -1,0 +1,88 @@
+# The SECOND reproduction study as it was run (2026-12-16..17), kept reproducible: data=simbench (version 2), the
+# CPU recipe as it stood then (model=small with 3 backbone stages, no heading term, the paper's fusion without the
+# range change), 600 steps of batch 4, 8 trained models x 3 seeds. Its tables are in docs/results.md ("The second
+# study"). The current study, `simbench`, runs today's default recipe.
+# Per-row budget: read off the proposed model's validation curve with the recipe of then (docs/results.md, "The
+# 1,500-step recipe", seed 42): the moving-vehicle L2 at 3 s is 0.94 / 0.77 / 0.73 x the zero-motion reference at
+# steps 300 / 600 / 900, and AP at 0.7 IoU 3.9 / 19.3 / 23.8 %: by 600 the forecasts had separated from zero motion.
+# The whole study as run (30 runs, two of them at 450 steps and set aside): 720 min of training and 78 min of
+# testing, about 6.6 hours with --jobs 2 on the 2-core Intel machine of 2026-12-16.
+#   lfplatform ablate --study simbench-2026-12-17 --background --jobs 2
+name: simbench-2026-12-17
+seeds: [0, 1, 2]
+# Overrides of every run, fit and test. The network groups default to +fusion=proposed
+# +curriculum=uncertainty +head=vehicle; each row changes only what its ablation changes.
+common:
+  - data=simbench
+  - model=small
+  # the recipe the study was run with (2026-12-16..17): model=small had 3 backbone stages, the CPU loss no heading
+  # term, the fusions no range change (each became the default later)
+  - model.backbone.num_stages=3
+  - model.loss.heading_weight=0.0
+  - fusion.range_change=false
+  - trainer=cpu
+  - trainer.max_steps=600
+  - trainer.val_check_interval=600
+  - checkpoint_every_n_steps=150       # last.ckpt, so a stopped run resumes
+  - trainer.limit_val_batches=1.0
+  - logger=tensorboard
+  - evaluation.log_images=0
+rows:
+  proposed: {label: Proposed Method}
+  early_fusion: {label: Early Fusion, overrides: [+fusion=early]}
+  no_transformer: {label: No Transformer Network, overrides: [+fusion=late]}
+  global_ego_motion: {label: Global Ego-Motion Feature, overrides: [fusion.ego_motion_frame=global]}
+  no_uncertainty: {label: No Uncertainty, overrides: [model.loss.uncertainty=false]}
+  no_curriculum: {label: No Learning Curriculum, overrides: [+curriculum=none]}
+  weight_curriculum: {label: Weight-based Curriculum, overrides: [+curriculum=weight]}
+  multiclass: {label: Multi-Class, overrides: [+head=multiclass]}
+  zero_motion:
+    label: Zero-Motion Forecast (reference)
+    evaluate: proposed                 # no training: the proposed model's checkpoint, t = 0 boxes held still
+    overrides: [evaluation.forecast=zero_motion]
+  proposed_probability:
+    # No Uncertainty has no scales to rank by, so it ranks by class probability (score: auto); this row ranks the
+    # proposed model's detections the same way, so that the two rows' AP differ only by what the training did.
+    label: Proposed Method, ranked by probability
+    evaluate: proposed
+    overrides: [model.postprocess.score=probability]
+tables:
+  - title: Ablation Study on Multi-Sweep Fusion (paper Table III), LEVEL_1 vehicles
+    rows: [early_fusion, no_transformer, global_ego_motion, proposed, zero_motion]
+    classes: [vehicle]
+  - title: Ablation Study on the Training Procedure (paper Table IV), LEVEL_1 vehicles
+    rows: [no_uncertainty, no_curriculum, weight_curriculum, proposed, proposed_probability]
+    classes: [vehicle]
+  - title: Full Sensor Range Multi-Class Detection and Motion Forecasting (paper Table V), LEVEL_1
+    rows: [{proposed: Vehicle Only}, multiclass]
+    classes: [vehicle, bicycle, pedestrian]
+calibration: [proposed]
+# The paper's claims, checked by the report per seed and on each difficulty level (LEVEL_1: more than 5 points in
+# the box, LEVEL_2: at least 1): `better` has the lower L2 (or higher AP) than `worse`. A metric may name one
+# level (LEVEL_2/AP/vehicle) to be checked on that level only.
+orderings:
+  - {better: proposed, worse: early_fusion, metric: vehicle/l2@3.0s}
+  - {better: proposed, worse: no_transformer, metric: vehicle/l2@3.0s}
+  - {better: proposed, worse: global_ego_motion, metric: vehicle/l2@3.0s}
+  - {better: proposed, worse: no_curriculum, metric: vehicle/l2@3.0s}
+  - {better: proposed, worse: weight_curriculum, metric: vehicle/l2@3.0s}
+  - {better: proposed, worse: no_uncertainty, metric: vehicle/l2@3.0s}
+  - {better: proposed, worse: no_uncertainty, metric: AP/vehicle}
+  - {better: proposed_probability, worse: no_uncertainty, metric: AP/vehicle}
+  - {better: proposed, worse: zero_motion, metric: vehicle/l2@3.0s}
+# Every L2 claim again on the moving vehicles (ground truth moves >= 1 m over the horizon), where forecasting
+# shows; the all-vehicle L2 is mostly parked cars and compares each row's own matched detections.
+  - {better: proposed, worse: zero_motion, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: early_fusion, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: no_transformer, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: global_ego_motion, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: no_curriculum, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: weight_curriculum, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: no_uncertainty, metric: vehicle/l2@3.0s/moving}
+# ... and as a fraction of holding each row's own matched boxes still (rows match different vehicles).
+  - {better: proposed, worse: early_fusion, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
+  - {better: proposed, worse: no_transformer, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
+  - {better: proposed, worse: global_ego_motion, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
+  - {better: proposed, worse: no_curriculum, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
+  - {better: proposed, worse: weight_curriculum, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
+  - {better: proposed, worse: no_uncertainty, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
