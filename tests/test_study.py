@@ -48,7 +48,8 @@ def _compose(overrides: list[str]):
     ("simbench-v1", 2026, "valid", "kl"), ("simbench-full", 2026, "valid", "kl")])
 def test_shipped_study_rows_compose_into_the_paper_ablations(name, data_seed, loss, mean_gradient):
     study = load_study(name)
-    assert {row.label for row in study.rows.values() if row.trained} == PAPER_ROWS
+    ours = {"No Range Change"} if name == "simbench" else set()  # the current study also measures the range change
+    assert {row.label for row in study.rows.values() if row.trained} == PAPER_ROWS | ours
     assert len(study.seeds) >= (2 if name == "simbench-v1" else 3)
     configs = {key: _compose([*study.common, *row.overrides]) for key, row in study.rows.items()}
     proposed = configs["proposed"]
@@ -60,6 +61,7 @@ def test_shipped_study_rows_compose_into_the_paper_ablations(name, data_seed, lo
         default = _compose(["data=simbench", "model=small"])
         assert proposed.model == default.model and proposed.fusion == default.fusion
         assert proposed.fusion.range_change is True and proposed.model.backbone.num_stages == 5
+        assert configs["no_range_change"].fusion.range_change is False
     elif name != "simbench-full":  # the recorded CPU studies keep the recipe their documented tables were run with
         assert proposed.model.backbone.num_stages == 3 and proposed.model.loss.heading_weight == 0.0
         assert proposed.fusion.range_change is False

@@ -27,6 +27,9 @@ common:
   - evaluation.log_images=0
 rows:
   proposed: {label: Proposed Method}
+  # not one of the paper's rows: the range change (ours, the default since 2026-12-25) taken out again, so that the
+  # study measures it paired by seed; this row is the paper's proposed fusion
+  no_range_change: {label: No Range Change, overrides: [fusion.range_change=false]}
   early_fusion: {label: Early Fusion, overrides: [+fusion=early]}
   no_transformer: {label: No Transformer Network, overrides: [+fusion=late]}
   global_ego_motion: {label: Global Ego-Motion Feature, overrides: [fusion.ego_motion_frame=global]}
@@ -46,7 +49,7 @@ rows:
     overrides: [model.postprocess.score=probability]
 tables:
   - title: Ablation Study on Multi-Sweep Fusion (paper Table III), LEVEL_1 vehicles
-    rows: [early_fusion, no_transformer, global_ego_motion, proposed, zero_motion]
+    rows: [early_fusion, no_transformer, global_ego_motion, no_range_change, proposed, zero_motion]
     classes: [vehicle]
   - title: Ablation Study on the Training Procedure (paper Table IV), LEVEL_1 vehicles
     rows: [no_uncertainty, no_curriculum, weight_curriculum, proposed, proposed_probability]
@@ -84,3 +87,7 @@ orderings:
   - {better: proposed, worse: no_curriculum, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
   - {better: proposed, worse: weight_curriculum, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
   - {better: proposed, worse: no_uncertainty, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
+# The range change against the paper's fusion (not a claim of the paper: what the default adds to it).
+  - {better: proposed, worse: no_range_change, metric: vehicle/l2@3.0s/moving}
+  - {better: proposed, worse: no_range_change, metric: vehicle/l2@3.0s/moving_vs_zero_motion}
+  - {better: proposed, worse: no_range_change, metric: AP/vehicle}
