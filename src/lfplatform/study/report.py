@@ -1,5 +1,5 @@
 """A study's finished rows as the paper's tables (mean +- std over seeds), the vehicle forecasts by motion and
-per difficulty level, the checks of the paper's orderings on each level, calibration plots (PNG) and the same
+per difficulty level, the checks of the study's orderings on each level, calibration plots (PNG) and the same
 tables on the dashboard. The tables are built by
 :mod:`lfplatform.metrics.results_table`.
 
@@ -162,8 +162,9 @@ def orderings_markdown(study: Study, results: Mapping[str, Sequence[Mapping[str,
     order = ("holds", "holds (1 seed)", "does not hold", "does not hold (1 seed)", "mixed across seeds", "not measured")
     tally = [f"{column}: " + ", ".join(f"{v} {counts[column][v]}" for v in order if v in counts[column])
              for column in columns]
-    return ("### The paper's orderings, checked\n\n"
-            "Margin: how much the first row beats the second (positive: as the paper found), paired by seed: "
+    return ("### The orderings, checked\n\n"
+            "The study file's claims (the paper's, and any of its own). Margin: how much the first row beats the "
+            "second (positive: as claimed), paired by seed: "
             "mean ± std over the seeds both rows finished, then each seed's. A claim holds when it holds on every "
             "such seed." + (" Each claim is checked on every difficulty level." if levels else "") + "\n\n"
             + markdown_table(("Claim", "Metric", *columns), rows) + "\nClaims per verdict: " + "; ".join(tally)
