@@ -1,6 +1,7 @@
 # The paper's ablations (Tables III and IV), its multi-class table (Table V) and calibration figure on the CPU
 # benchmark data=simbench (version 2), with the default recipe of `lfplatform fit` (model=small: 5 backbone stages,
-# the CPU loss with its heading term, the fusions' range change): 8 trained models x 3 seeds.
+# the CPU loss with its heading term, the fusions' range change): 9 trained models (the paper's 8 and No Range
+# Change) x 3 seeds.
 # Per-row budget: 600 steps of batch 4, read off the proposed model's validation curve with this recipe
 # (docs/results.md, "The third study's budget", seed 0, 2026-12-25): the moving-vehicle L2 at 3 s is 0.73 / 0.66 x
 # the zero-motion reference at steps 300 / 600 (7.7 of the true 15.4 m predicted), so at 600 the rows' forecasts
@@ -8,8 +9,8 @@
 # previous study (simbench-2026-12-17) ran an older recipe. AP at 0.7 IoU is 21 % at step 600, far from this
 # recipe's plateau (57 % by 2,500 steps without the range change): the rows are compared well before convergence;
 # a longer budget needs a faster machine (data=simbench-full is the GPU study).
-# Cost on the 2-core AMD EPYC of 2026-12-25: two one-thread runs side by side train 0.45-0.47 steps/s each, 22-23
-# minutes per 600 steps with a validation.
+# Cost on the 2-core AMD EPYC of 2026-12-25: two runs side by side (one thread each) take 16-25 minutes of fit and
+# 2-4 of test per run (seed 0): 27 runs in about 5-6 hours with --jobs 2.
 #   lfplatform ablate --background --jobs 2   (resumable: rerun the same command to continue)
 name: simbench
 seeds: [0, 1, 2]
