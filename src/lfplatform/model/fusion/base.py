@@ -198,6 +198,19 @@ class SweepFusion(Fusion):
         return self.warp_and_concatenate(current, previous, xyz, valid, sweep_to_current)
 
 
+RANGE_CHANGE_CLIP = 5.0  # metres: a car at 12 m/s moves 4.8 m over 4 sweeps at 10 Hz; larger is an occlusion edge
+
+
+def signed_range_change(moved_range: torch.Tensor, landed: torch.Tensor, current_range: torch.Tensor) -> torch.Tensor:
+    """The builtin fusions' ``range_change`` channel (not in the paper): how each surface moved along its ray.
+    moved_range (N, 1, H, W), the ego-motion-compensated range r' of the previous point on each current pixel;
+    landed (N, 1, H, W), where a previous point landed; current_range (N, 1, H, W), 0 where empty ->
+    (N, 1, H, W) r' minus the current range in metres, clipped to +-RANGE_CHANGE_CLIP, 0 where either is missing."""
+    both = (landed > 0) & (current_range > 0)
+    change = torch.where(both, moved_range - current_range, torch.zeros_like(moved_range))
+    return change.clamp(-RANGE_CHANGE_CLIP, RANGE_CHANGE_CLIP)
+
+
 def concatenate_sweeps(current: torch.Tensor, per_sweep: list[torch.Tensor], channels_last: bool) -> torch.Tensor:
     """current (B, F, H, W) and S previous sweeps' maps per_sweep[i] (B S, K_i, H, W), sample by sample, ->
     (B, F + S sum(K_i), H, W): current, then per previous sweep its maps in list order. With ``channels_last``

@@ -8,7 +8,7 @@ x' = P_0 P_s^-1 x (nearest r' wins per pixel, see :func:`warp_to_current_frame`)
 - intensity: the point's intensity channel;
 - valid: 1 where a point landed;
 - with ``range_change=true`` (not in the paper), the rendered range minus the current range channel, clipped to
-  +-5 m and 0 where either is missing (:func:`~lfplatform.model.fusion.proposed.signed_range_change`): the same
+  +-5 m and 0 where either is missing (:func:`~lfplatform.model.fusion.base.signed_range_change`): the same
   cue the sweep-feature fusions' option adds.
 
 These are concatenated after the current sweep's C channels and fed to one small CNN; there is no per-sweep
@@ -22,8 +22,7 @@ import torch
 from lfplatform.data.batch import Batch
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.model.blocks import NetworkInputError, require_positive_int, residual_stack
-from lfplatform.model.fusion.base import Fusion
-from lfplatform.model.fusion.proposed import signed_range_change
+from lfplatform.model.fusion.base import Fusion, signed_range_change
 from lfplatform.model.warp import transform_points, warp_to_current_frame
 from lfplatform.registry import FUSION
 

@@ -11,9 +11,10 @@ Pipeline for a sample of S+1 sweeps (sweep 0 current):
    features, warp mask[, range change]).
 
 ``range_change=true`` (not in the paper; default false) adds, per previous sweep, the ego-motion-compensated
-range of its point that lands on each current pixel minus the current range there (metres, clipped to
-+-``RANGE_CHANGE_CLIP``, 0 where either is missing): a signed, explicit cue of how each surface moved, which
-the paper leaves for the backbone to infer from the warped features.
+range of its point that lands on each current pixel minus the current range there
+(:func:`~lfplatform.model.fusion.base.signed_range_change`: metres, clipped to +-5, 0 where either is missing): a
+signed, explicit cue of how each surface moved, which the paper leaves for the backbone to infer from the warped
+features.
 
 The transformer runs on the previous sweeps only: the paper says "the extracted features from the previous
 sweeps are concatenated with the corresponding ego-motion features and passed into another CNN" and that the
@@ -29,22 +30,12 @@ from lfplatform.data.batch import Batch
 from lfplatform.data.sensor import SensorSpec
 from lfplatform.geometry.projection import column_to_azimuth
 from lfplatform.model.blocks import NetworkInputError, require_positive_int, residual_stack
-from lfplatform.model.fusion.base import SweepFusion, concatenate_sweeps
+from lfplatform.model.fusion.base import SweepFusion, concatenate_sweeps, signed_range_change
 from lfplatform.model.runtime import is_channels_last
 from lfplatform.model.warp import transform_points
 from lfplatform.registry import FUSION
 
 EGO_MOTION_FRAMES = ("local", "global")
-RANGE_CHANGE_CLIP = 5.0  # metres: a car at 12 m/s moves 4.8 m over 4 sweeps at 10 Hz; larger is an occlusion edge
-
-
-def signed_range_change(moved_range: torch.Tensor, landed: torch.Tensor, current_range: torch.Tensor) -> torch.Tensor:
-    """The range change of the module docstring: moved_range (N, 1, H, W), the previous point's r' on each current
-    pixel; landed (N, 1, H, W), where a previous point landed; current_range (N, 1, H, W), 0 where empty ->
-    (N, 1, H, W) metres, clipped to +-RANGE_CHANGE_CLIP, 0 where either point is missing."""
-    both = (landed > 0) & (current_range > 0)
-    change = torch.where(both, moved_range - current_range, torch.zeros_like(moved_range))
-    return change.clamp(-RANGE_CHANGE_CLIP, RANGE_CHANGE_CLIP)
 
 
 def ego_motion_features(
