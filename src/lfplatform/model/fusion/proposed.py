@@ -10,11 +10,11 @@ Pipeline for a sample of S+1 sweeps (sweep 0 current):
    (:func:`warp_to_current_frame`); output = concat(current features, then per previous sweep s = 1..S: warped
    features, warp mask[, range change]).
 
-``range_change=true`` (not in the paper; default false) adds, per previous sweep, the ego-motion-compensated
-range of its point that lands on each current pixel minus the current range there
-(:func:`~lfplatform.model.fusion.base.signed_range_change`: metres, clipped to +-5, 0 where either is missing): a
-signed, explicit cue of how each surface moved, which the paper leaves for the backbone to infer from the warped
-features.
+``range_change=true`` (not in the paper; the constructor defaults to false, the ``fusion/`` configs to true) adds,
+per previous sweep, the ego-motion-compensated range of its point that lands on each current pixel minus the
+current range there (:func:`~lfplatform.model.fusion.base.signed_range_change`: metres, clipped to +-5, 0 where
+either is missing): a signed, explicit cue of how each surface moved, which the paper leaves for the backbone to
+infer from the warped features.
 
 The transformer runs on the previous sweeps only: the paper says "the extracted features from the previous
 sweeps are concatenated with the corresponding ego-motion features and passed into another CNN" and that the
