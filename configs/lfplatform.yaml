@@ -20,14 +20,14 @@ seed: 42
 # Checkpoint to start from: a path, or `last` for the newest last.ckpt under output_root (resume).
 ckpt_path: null
 # `fit` writes checkpoints/last.ckpt (the latest state) at every validation and at the end; set N to write it
-# every N optimiser steps as well. checkpoints/best-<step>.ckpt holds the best validation by the headline AP
+# every N optimiser steps as well (a fast_dev_run writes none). checkpoints/best-step=<N>.ckpt holds the best validation by the headline AP
 # (callbacks.best_checkpoint.monitor, default val/AP/vehicle, mode max).
 checkpoint_every_n_steps: null
 # Where runs go: every run gets its own directory <output_root>/<run_name>.
 output_root: outputs
 run_name: ${now:%Y-%m-%d_%H-%M-%S}
 # How the run shows on a W&B dashboard (configs/logger/wandb.yaml reads them; TensorBoard separates runs by
-# directory): `lfplatform study` sets group <study>/<row> (the seeds of one row), tags study:, row:, seed:,
+# directory): `lfplatform ablate` sets group <study>/<row> (the seeds of one row), tags study:, row:, seed:,
 # stage: and the title <study>/<row>/seed<k>/<stage>. A -m sweep job is titled and tagged by its overrides.
 run_group: null
 run_tags: []
@@ -86,8 +86,8 @@ hydra:
       lfplatform: range-view LiDAR detection and motion forecasting (LaserFlow).
       Usage: lfplatform fit|validate|test|predict [overrides]   (see `lfplatform --help` for all commands)
     footer: |
-      Choose a group with group=NAME, e.g. fusion=early (or +fusion=early: the CLI drops the + for the groups
-      above). Sweep with -m: fusion=choice(early,late), fusion=glob(*), seed=range(3).
+      Choose a group with group=NAME, e.g. fusion=early (or +fusion=early: the CLI drops the + for the top-level
+      groups above; model/loss=paper takes no +). Sweep with -m: fusion=choice(early,late), fusion=glob(*), seed=range(3).
       Any Lightning Trainer argument: trainer.ARG=VALUE (e.g. trainer.fast_dev_run=true); debug=fdr runs
       fast_dev_run on a tiny dataset. Loggers and callbacks are _target_ configs: logger.entity=TEAM,
       logger.tags=[a,b], callbacks.best_checkpoint.monitor=val/loss callbacks.best_checkpoint.mode=min.

@@ -234,10 +234,14 @@ def test_added_keys_that_are_read_are_accepted(cli):
 
 def test_verbose_adds_the_traceback_and_keeps_the_line_and_code(cli):
     for args in ([*FIT, "data.batch_size=0", "--verbose"], ["fit", "+fusion=nope", "--verbose"],
-                 [*FIT, "fusion.chanels=3", "--verbose"]):
+                 [*FIT, "fusion.chanels=3", "--verbose"], ["ablate", "--jobs", "0", "--verbose"],
+                 ["bench", "--sensors", "hdl99", "--verbose"],
+                 ["export", "ckpt_path=last", "format=onnx", "output_root=nowhere", "--verbose"]):
         result = cli(args)
-        assert result.code == 2 and "Traceback" in result.err, result.err[-2000:]
-        assert ": error: " in result.err.strip().splitlines()[-1]
+        assert result.code == 2 and "Traceback" in result.err, (args, result.err[-2000:])
+        assert result.err.strip().splitlines()[-1].startswith(f"lfplatform {args[0]}: error: ")
+        without = cli(args[:-1])
+        assert without.code == 2 and len(without.err.strip().splitlines()) == 1, (args, without.err[-2000:])
 
 
 def test_a_bug_is_not_reported_as_a_user_error(cli, monkeypatch):

@@ -83,5 +83,7 @@ def test_sweeps_with_choice_glob_and_range(tmp_path, dataset_cache):
             jobs.setdefault(run, []).append(sorted(o for o in OmegaConf.load(overrides) if o.split("=")[0] in
                                                    ("fusion", "seed")))
             assert (overrides.parents[1] / "metrics_val.json").is_file()
+            # a fast_dev_run leaves no checkpoint for a later ckpt_path=last to pick
+            assert not list(overrides.parents[1].glob("checkpoints/*.ckpt"))
     assert jobs == {"choice": [["fusion=early"], ["fusion=late"]],
                     "globrange": [["fusion=late", "seed=1"], ["fusion=late", "seed=2"]]}

@@ -3,12 +3,16 @@ PyTorch's head outputs within 1e-4 at batch sizes other than the traced one."""
 
 from __future__ import annotations
 
+import os
+import shutil
+
 import numpy as np
 import pytest
 import torch
 
 import lfplatform
 from lfplatform.data.sensor import SensorSpec
+from lfplatform.errors import UserError
 from lfplatform.export import OUTPUT_NAMES, ExportError, TensorNetwork, export_program, load_runner
 from lfplatform.export.command import main as export_main
 from lfplatform.export.exporters import eager_runner, example_inputs, max_difference, write
@@ -75,6 +79,23 @@ def test_bad_export_arguments_are_one_line_errors(trained_checkpoint, tmp_path):
         export_main([f"ckpt_path={path}", "format=onnx", "device=cuda"])
     with pytest.raises(ExportError, match="needs a checkpoint"):
         export_main(["format=onnx"])
+
+
+def test_ckpt_path_last_exports_the_newest_run_below_output_root(trained_checkpoint, tmp_path, capsys):
+    path, _, _ = trained_checkpoint
+    with pytest.raises(UserError, match="no run with checkpoints/last.ckpt under"):
+        export_main(["ckpt_path=last", "format=torch_export", f"output_root={tmp_path / 'runs'}"])
+    older, newer = (tmp_path / "runs" / name / "checkpoints" / "last.ckpt" for name in ("a", "b"))
+    for target in (older, newer):
+        target.parent.mkdir(parents=True)
+    older.write_bytes(b"not a checkpoint")  # picked instead of the newest, it would fail to load
+    shutil.copyfile(path, newer)
+    os.utime(older, (1e9, 1e9))
+    out = tmp_path / "model.pt2"
+    assert export_main(["ckpt_path=last", "format=torch_export", f"out={out}",
+                        f"output_root={tmp_path / 'runs'}"]) == 0
+    assert f"wrote {out.resolve()}" in capsys.readouterr().out
+    assert out.stat().st_size > 0
 
 
 @pytest.mark.parametrize("fmt,suffix", [("onnx", ".onnx"), ("torch_export", ".pt2")])

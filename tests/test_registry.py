@@ -1,5 +1,9 @@
+import warnings
+from importlib.metadata import EntryPoint
+
 import pytest
 
+from lfplatform import registry as registry_module
 from lfplatform.registry import FUSION, REGISTRIES, Registry, RegistryError
 
 
@@ -45,3 +49,27 @@ def test_entry_point_plugin_is_found():
     assert "gated" in FUSION.names()
     assert FUSION.origin("gated") == "lfplatform-gated-fusion"
     assert FUSION.get("gated").__name__ == "GatedFusion"
+
+
+def test_an_entry_point_with_a_taken_name_is_ignored_with_a_warning_naming_both(monkeypatch):
+    """A plugin cannot replace a builtin (or an earlier plugin) silently: the first registration stays, and the
+    warning says which distribution was ignored and who holds the name."""
+    points = [EntryPoint("alpha", "builtins:float", "lfplatform.widget"),
+              EntryPoint("beta", "builtins:complex", "lfplatform.widget")]
+    monkeypatch.setattr(registry_module, "entry_points", lambda group: points if group == "lfplatform.widget" else [])
+    registry = Registry("widget")
+    registry.add("alpha", int)
+    with pytest.warns(UserWarning, match=r"ignoring widget plugin 'alpha' from builtins:float: the name is already "
+                                         r"registered by builtin; rename the entry point"):
+        assert registry.names() == ["alpha", "beta"]
+    assert registry.get("alpha") is int and registry.get("beta") is complex
+
+
+def test_an_entry_point_seen_twice_from_one_distribution_is_no_conflict(monkeypatch):
+    point = EntryPoint("alpha", "builtins:float", "lfplatform.widget")
+    monkeypatch.setattr(registry_module, "entry_points", lambda group: [point, point])
+    registry = Registry("widget")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert registry.names() == ["alpha"]
+    assert registry.get("alpha") is float

@@ -3,7 +3,7 @@
 # drop one (~callbacks.model_summary) or add one (+callbacks.stop._target_=lightning.pytorch.callbacks.EarlyStopping
 # +callbacks.stop.monitor=val/AP/vehicle +callbacks.stop.mode=max). lfplatform's own callbacks (last.ckpt, the
 # curriculum's alpha, the training counters, the progress bar) are always added.
-best_checkpoint:        # checkpoints/best-<step>.ckpt: the best validation so far by the headline AP
+best_checkpoint:        # checkpoints/best-step=<N>.ckpt: the best validation so far by the headline AP
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
   filename: best-{step}
   monitor: val/AP/vehicle

@@ -5,8 +5,8 @@
 _target_: lightning.pytorch.loggers.WandbLogger
 project: lfplatform
 entity: null
-group: ${oc.select:run_group,null}   # `lfplatform study`: <study>/<row>
-tags: ${oc.select:run_tags,[]}     # `lfplatform study`: study:, row:, seed:, stage:
+group: ${oc.select:run_group,null}   # `lfplatform ablate`: <study>/<row>
+tags: ${oc.select:run_tags,[]}     # `lfplatform ablate`: study:, row:, seed:, stage:
 notes: null
 name: ${oc.select:run_title,null}  # null: a -m sweep job's overrides, else the run directory's name
 mode: auto             # auto | online | offline | disabled

@@ -3,7 +3,7 @@
 # num_stages: 5 column halvings (stride 32, so sensor widths must be multiples of 32; 352 K parameters, about the
 # step time of 3): a pixel sees the whole of a near car. With the heading term, 2,000 steps of data=simbench gave
 # test AP 52.0 % at 0.7 IoU against 42.4 % with 3 stages and no heading term (docs/results.md, "Five backbone
-# stages"). The reproduction study ran with 3 (its definition pins them).
+# stages"). The current study (`lfplatform ablate`, simbench) runs it; the two earlier studies pinned 3.
 defaults:
   - loss: cpu
   - _self_

@@ -19,14 +19,12 @@ import logging
 import os
 import re
 import sys
-import traceback
 from pathlib import Path
 
 from lfplatform import configs_dir
-from lfplatform.errors import USER_ERROR_EXIT_CODE, UserError, one_line
+from lfplatform.errors import USER_ERROR_EXIT_CODE, VERBOSE_ENV, UserError, one_line, print_traceback_if_verbose
 
 COMMAND_ENV = "LFPLATFORM_COMMAND"
-VERBOSE_ENV = "LFPLATFORM_VERBOSE"
 HYDRA_COMMANDS = ("fit", "validate", "test", "predict", "data")
 COMMANDS = HYDRA_COMMANDS + ("plugins", "bench", "ablate", "export")
 USAGE = """\
@@ -248,8 +246,7 @@ def main(argv: list[str] | None = None) -> None:
         message = user_error_message(error)
         if message is None:
             raise
-        if os.environ.get(VERBOSE_ENV) == "1":
-            traceback.print_exc()
+        print_traceback_if_verbose()
         command = os.environ.get(COMMAND_ENV, "")
         prefix = f"lfplatform {command}" if command else "lfplatform"
         print(f"{prefix}: error: {message}", file=sys.stderr, flush=True)

@@ -13,9 +13,19 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 import re
+import traceback
 
 USER_ERROR_EXIT_CODE = 2
+VERBOSE_ENV = "LFPLATFORM_VERBOSE"  # set by ``--verbose``; inherited by DDP ranks and the study's runs
+
+
+def print_traceback_if_verbose() -> None:
+    """The traceback of the exception being handled, on stderr, when ``--verbose`` (or ``LFPLATFORM_VERBOSE=1``)
+    asked for it; the caller prints its one-line message after it."""
+    if os.environ.get(VERBOSE_ENV) == "1":
+        traceback.print_exc()
 
 
 def finite_real(value: object) -> float:

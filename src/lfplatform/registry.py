@@ -56,9 +56,12 @@ class Registry:
         if self._builtin_module is not None:
             import_module(self._builtin_module)  # its decorators register the builtin parts
         for ep in entry_points(group=f"lfplatform.{self.kind}"):
-            if ep.name in self._objects:
-                continue
             origin = ep.dist.name if ep.dist is not None else ep.value
+            if ep.name in self._objects:
+                if self._origins[ep.name] != origin:  # the same distribution seen twice on sys.path is no conflict
+                    warnings.warn(f"lfplatform: ignoring {self.kind} plugin '{ep.name}' from {origin}: the name is "
+                                  f"already registered by {self._origins[ep.name]}; rename the entry point")
+                continue
             try:
                 obj = ep.load()
             except Exception as err:  # a broken third-party plugin must not take the platform down

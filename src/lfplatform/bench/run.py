@@ -55,6 +55,7 @@ from lfplatform.bench.report import to_markdown
 from lfplatform.bench.scaling import scaling_section
 from lfplatform.bench.streaming import streaming_section
 from lfplatform.bench.timing import matmul_gflops
+from lfplatform.errors import print_traceback_if_verbose
 from lfplatform.bench.training import training_section
 
 __all__ = ["compose_config", "main", "run_benchmark"]  # compose_config: the configs tests compose as the bench does
@@ -124,6 +125,7 @@ def main(argv: list[str]) -> int:
     try:
         settings = resolve_settings(args)
     except (BenchConfigError, ValueError) as error:
+        print_traceback_if_verbose()
         print(f"lfplatform bench: error: {error}", file=sys.stderr)
         return 2
 

@@ -29,7 +29,7 @@ from lfplatform.export.exporters import (
 from lfplatform.export.wrapper import INPUT_NAMES, TensorNetwork
 
 USAGE = """\
-usage: lfplatform export ckpt_path=CKPT format=onnx|torch_export out=FILE [options]
+usage: lfplatform export ckpt_path=CKPT|last format=onnx|torch_export out=FILE [options]
 
 Writes the checkpoint's network as a file for deployment: inputs images (B, S+1, C, H, W) float32,
 xyz (B, S+1, H, W, 3) float32, valid (B, S+1, H, W) bool, sweep_to_current (B, S+1, 4, 4) float32
@@ -37,17 +37,20 @@ xyz (B, S+1, H, W, 3) float32, valid (B, S+1, H, W) bool, sweep_to_current (B, S
 for a head trained with head.motion_state=true (the head's HeadOutput fields); B is dynamic. The file is run
 and compared with eager PyTorch before the command ends.
 
+ckpt_path=last is the newest checkpoints/last.ckpt below output_root, as for fit and test.
+
 options:
-  out=FILE          default: the checkpoint's name with .onnx or .pt2
-  tolerance=1e-4    largest absolute difference to eager PyTorch that is accepted
-  latency_runs=0    > 0: time eager and exported (median of that many runs) and print both
-  batch_size=1      batch size of the timing
-  threads=0         > 0: torch and onnxruntime intra-op threads for the timing (0: their defaults)
-  opset=18          ONNX opset
+  out=FILE             default: the checkpoint's name with .onnx or .pt2
+  output_root=outputs  where ckpt_path=last looks for runs
+  tolerance=1e-4       largest absolute difference to eager PyTorch that is accepted
+  latency_runs=0       > 0: time eager and exported (median of that many runs) and print both
+  batch_size=1         batch size of the timing
+  threads=0            > 0: torch and onnxruntime intra-op threads for the timing (0: their defaults)
+  opset=18             ONNX opset
 """
 
 _DEFAULTS = {"ckpt_path": None, "format": None, "out": None, "tolerance": "1e-4", "latency_runs": "0",
-             "batch_size": "1", "threads": "0", "opset": "18"}
+             "batch_size": "1", "threads": "0", "opset": "18", "output_root": "outputs"}
 
 
 def parse(args: list[str]) -> dict[str, str | None]:
@@ -59,7 +62,7 @@ def parse(args: list[str]) -> dict[str, str | None]:
             raise ExportError(f"unknown argument '{item}'; arguments are {', '.join(k + '=...' for k in options)}")
         options[key] = value
     if not options["ckpt_path"]:
-        raise ExportError("export needs a checkpoint: ckpt_path=outputs/<run>/checkpoints/last.ckpt")
+        raise ExportError("export needs a checkpoint: ckpt_path=outputs/<run>/checkpoints/last.ckpt or ckpt_path=last")
     if options["format"] not in FORMATS:
         raise ExportError(f"format={options['format']}: choose format=onnx or format=torch_export")
     return options
@@ -100,7 +103,12 @@ def main(args: list[str]) -> int:
     batch_size = _number(options, "batch_size", int, 1)
     threads = _number(options, "threads", int, 0)
     opset = _number(options, "opset", int, 7)
-    checkpoint = Path(str(options["ckpt_path"])).expanduser()
+    if options["ckpt_path"] == "last":
+        from lfplatform.training.commands import find_last_checkpoint
+
+        checkpoint = find_last_checkpoint(Path(str(options["output_root"])).expanduser())
+    else:
+        checkpoint = Path(str(options["ckpt_path"])).expanduser()
     out = Path(options["out"]).expanduser() if options["out"] else checkpoint.with_suffix(FORMATS[fmt])
     if out.suffix != FORMATS[fmt]:
         raise ExportError(f"out={out}: a {fmt} file is named *{FORMATS[fmt]}")

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from lfplatform import configs_dir
+from lfplatform.errors import print_traceback_if_verbose
 from lfplatform.evaluation.tables import ResultsInputError
 from lfplatform.study.definition import StudyDefinitionError, available_studies, load_study
 
@@ -138,7 +139,6 @@ def main(argv: list[str]) -> int:
     except BrokenPipeError:
         raise  # the reader of the output went away: lfplatform.cli stops quietly
     except (StudyDefinitionError, StudyBusyError, ResultsInputError, ValueError, OSError) as err:
-        if os.environ.get("HYDRA_FULL_ERROR") == "1":  # --verbose
-            raise
+        print_traceback_if_verbose()
         print(f"lfplatform ablate: error: {err}".replace("\n", " "), file=sys.stderr)
         return 2

@@ -4,7 +4,8 @@ Lightning's ``ModelCheckpoint(save_last=True, monitor=...)`` rewrites last.ckpt 
 improves, so a run killed after validations at steps 3, 6 and 9 would resume from step 3. :class:`LastCheckpoint`
 writes it at the end of every validation of ``fit`` (not the sanity check), every ``every_n_steps`` optimiser
 steps when set (``checkpoint_every_n_steps``), and at the end of ``fit``; the best-``val/loss`` checkpoint stays
-with ``ModelCheckpoint``.
+with ``ModelCheckpoint``. A ``fast_dev_run`` (``debug=fdr``) writes none, as Lightning's own checkpoints do not: its
+one-batch state would otherwise become the newest last.ckpt that ``ckpt_path=last`` picks.
 
 Each write goes to a hidden temporary beside last.ckpt that rank 0 renames onto it, so a kill during a write
 leaves the previous last.ckpt whole (a leftover temporary is overwritten by the next write).
@@ -63,11 +64,13 @@ class LastCheckpoint(Checkpoint):
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs, batch, batch_idx) -> None:
         step = trainer.global_step
+        if trainer.fast_dev_run:
+            return
         if self.every_n_steps and step > 0 and step % self.every_n_steps == 0 and step != self._step_saved:
             self.save(trainer)
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if trainer.sanity_checking or trainer.state.fn != "fit":
+        if trainer.sanity_checking or trainer.state.fn != "fit" or trainer.fast_dev_run:
             return
         self.save(trainer)
 
