@@ -38,6 +38,16 @@ def test_every_option_composes(group):
             assert cfg[group]["name"] == option
 
 
+def test_the_simbench_cpu_experiment_is_the_measured_command():
+    """experiment=simbench_cpu is the command of docs/results.md's 3,000-step run, and only that."""
+    cfg = _compose(["experiment=simbench_cpu"])
+    measured = _compose(["data=simbench", "trainer.max_steps=3000", "trainer.val_check_interval=500",
+                         "trainer.limit_val_batches=1.0", "checkpoint_every_n_steps=100", "evaluation.log_images=0"])
+    strip = lambda c: OmegaConf.to_container(OmegaConf.create({k: v for k, v in c.items() if k != "hydra"}))
+    assert strip(cfg) == strip(measured)
+    assert cfg.data.source.num_scenes.train == 64 and cfg.fusion.range_change is True
+
+
 def test_experiment_selects_paper_presets():
     cfg = _compose(["experiment=paper_atg4d"])
     assert cfg.model.backbone.channels == 64
