@@ -55,8 +55,8 @@ from lfplatform.bench.report import to_markdown
 from lfplatform.bench.scaling import scaling_section
 from lfplatform.bench.streaming import streaming_section
 from lfplatform.bench.timing import matmul_gflops
-from lfplatform.errors import print_traceback_if_verbose
 from lfplatform.bench.training import training_section
+from lfplatform.errors import print_traceback_if_verbose
 
 __all__ = ["compose_config", "main", "run_benchmark"]  # compose_config: the configs tests compose as the bench does
 
