@@ -25,8 +25,11 @@ from lightning.pytorch.callbacks import Callback, Checkpoint
 LAST = "last.ckpt"
 
 
-def save_last_checkpoint(trainer: L.Trainer, dirpath: str | os.PathLike) -> Path:
-    """Write the trainer's full state to ``dirpath/last.ckpt`` atomically; call it on every rank (DDP)."""
+def save_last_checkpoint(trainer: L.Trainer, dirpath: str | os.PathLike) -> Path | None:
+    """Write the trainer's full state to ``dirpath/last.ckpt`` atomically; call it on every rank (DDP). A
+    ``fast_dev_run`` writes nothing and gets None."""
+    if trainer.fast_dev_run:
+        return None
     target = Path(dirpath) / LAST
     temporary = target.with_name(f".{LAST}.partial")
     # every rank calls it; rank 0 writes, then all meet at a barrier. The full training state (optimiser, loops):
@@ -57,20 +60,18 @@ class LastCheckpoint(Checkpoint):
         self.every_n_steps = int(every_n_steps or 0)
         self._step_saved = -1
 
-    def save(self, trainer: L.Trainer) -> Path:
+    def save(self, trainer: L.Trainer) -> Path | None:
         path = save_last_checkpoint(trainer, self.dirpath)
         self._step_saved = trainer.global_step
         return path
 
     def on_train_batch_end(self, trainer: L.Trainer, pl_module: L.LightningModule, outputs, batch, batch_idx) -> None:
         step = trainer.global_step
-        if trainer.fast_dev_run:
-            return
         if self.every_n_steps and step > 0 and step % self.every_n_steps == 0 and step != self._step_saved:
             self.save(trainer)
 
     def on_validation_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        if trainer.sanity_checking or trainer.state.fn != "fit" or trainer.fast_dev_run:
+        if trainer.sanity_checking or trainer.state.fn != "fit":
             return
         self.save(trainer)
 

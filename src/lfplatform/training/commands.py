@@ -463,10 +463,8 @@ def run(command: str, cfg: DictConfig) -> None:
         results = module.evaluation_results
         if results is None or results.step != trainer.global_step:  # no validation ran at the final step
             trainer.validate(module, datamodule=datamodule, verbose=False)
-        # last.ckpt is written at validations (and every N steps); make it the final state whatever the interval
-        # (a fast_dev_run writes none: see lfplatform.training.checkpointing).
-        if not trainer.fast_dev_run:
-            save_last_checkpoint(trainer, run_dir / "checkpoints")
+        # last.ckpt is written at validations (and every N steps); make it the final state whatever the interval.
+        save_last_checkpoint(trainer, run_dir / "checkpoints")
         print(f"rank {trainer.global_rank}: training finished at global step {trainer.global_step}", flush=True)
         stage = "val"
     elif command in ("validate", "test"):
